@@ -1,0 +1,35 @@
+"""pendax: differentiable dynamics and control of n-body planar pendulums.
+
+Importing pendax enables JAX's 64-bit mode (`jax_enable_x64`): every array pendax makes is
+float64. The paper's tolerances (rtol 1e-7, atol 1e-10) and the sliding-mode gain
+beta/eps = 1e9 are beyond float32.
+"""
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+from ._bodies import Body as Body
+from ._bodies import l_body as l_body
+from ._bodies import polygon_area_centroid_inertia as polygon_area_centroid_inertia
+from ._bodies import polygon_body as polygon_body
+from ._dynamics import cm_positions as cm_positions
+from ._dynamics import coriolis_matrix as coriolis_matrix
+from ._dynamics import cubic_damping as cubic_damping
+from ._dynamics import damping_forces as damping_forces
+from ._dynamics import damping_matrix as damping_matrix
+from ._dynamics import dissipation_rate as dissipation_rate
+from ._dynamics import energy as energy
+from ._dynamics import forward_dynamics as forward_dynamics
+from ._dynamics import generalized_forces as generalized_forces
+from ._dynamics import gravity_forces as gravity_forces
+from ._dynamics import hinge_positions as hinge_positions
+from ._dynamics import hinge_torques as hinge_torques
+from ._dynamics import kinetic_energy as kinetic_energy
+from ._dynamics import mass_matrix as mass_matrix
+from ._dynamics import potential_energy as potential_energy
+from ._dynamics import spd_solve as spd_solve
+from ._pendulum import PAPER_ACTUAL_DENSITIES as PAPER_ACTUAL_DENSITIES
+from ._pendulum import PAPER_DENSITY as PAPER_DENSITY
+from ._pendulum import Pendulum as Pendulum
+from ._pendulum import paper_pendulum as paper_pendulum

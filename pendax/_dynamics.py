@@ -1,0 +1,217 @@
+r"""Equations of motion of the damped n-body planar pendulum (Sect. 2, Eqs. 3–8, 24–29).
+
+$$M(\theta)\ddot\theta + S(\theta)[\dot\theta]^2 + C\dot\theta + D(\dot\theta) + F(\theta)
+= \tau, \qquad Q := -\{S[\dot\theta]^2 + C\dot\theta + D + F\}.$$
+
+All functions are pure, take one pendulum and one state, are vectorised over the bodies (no
+Python loop) and jitted; batch them with `jax.vmap`.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+from jaxtyping import Array, ArrayLike, Float
+
+from ._pendulum import Pendulum
+
+__all__ = [
+    "mass_matrix",
+    "coriolis_matrix",
+    "gravity_forces",
+    "damping_matrix",
+    "cubic_damping",
+    "damping_forces",
+    "hinge_torques",
+    "generalized_forces",
+    "forward_dynamics",
+    "spd_solve",
+    "kinetic_energy",
+    "potential_energy",
+    "energy",
+    "dissipation_rate",
+    "hinge_positions",
+    "cm_positions",
+]
+
+
+def _mbar(m: Array) -> Array:
+    r"""$\bar m_i = \sum_{k>i} m_k$ (Eq. 6), $\bar m_n = 0$."""
+    return jnp.cumsum(m[::-1])[::-1] - m
+
+
+def _pair_terms(p: Pendulum, theta: Array, trig) -> Array:
+    r"""$K_{ij} = l_i l_j [m_j b_j\,\mathrm{trig}(\theta_{ij} - \psi_j) + \bar m_j\,\mathrm{trig}\,\theta_{ij}]$."""
+    th_ij = theta[:, None] - theta[None, :]
+    mb = (p.m * p.b)[None, :]
+    return jnp.outer(p.l, p.l) * (
+        mb * trig(th_ij - p.psi[None, :]) + _mbar(p.m)[None, :] * trig(th_ij)
+    )
+
+
+@jax.jit
+def mass_matrix(p: Pendulum, theta: Float[ArrayLike, " n"]) -> Float[Array, "n n"]:
+    r"""Mass matrix $M(\theta)$, Eqs. (4)–(5): symmetric positive definite.
+
+    $m_{ii} = J_i + l_i^2(m_i b_i^2 + \bar m_i)$,
+    $m_{ij} = l_i l_j[m_j b_j\cos(\theta_{ij} - \psi_j) + \bar m_j\cos\theta_{ij}]$ for $i<j$.
+    """
+    theta = jnp.asarray(theta, dtype=jnp.float64)
+    k = _pair_terms(p, theta, jnp.cos)
+    upper = jnp.triu(k, 1)
+    diag = p.J + p.l**2 * (p.m * p.b**2 + _mbar(p.m))
+    return upper + upper.T + jnp.diag(diag)
+
+
+@jax.jit
+def coriolis_matrix(p: Pendulum, theta: Float[ArrayLike, " n"]) -> Float[Array, "n n"]:
+    r"""The skew-symmetric matrix $S(\theta)$ of Eq. (7), multiplying $[\dot\theta]^2$.
+
+    $s_{ij} = l_i l_j[m_j b_j\sin(\theta_{ij} - \psi_j) + \bar m_j\sin\theta_{ij}]$ for $i<j$,
+    $s_{ji} = -s_{ij}$.
+    """
+    theta = jnp.asarray(theta, dtype=jnp.float64)
+    upper = jnp.triu(_pair_terms(p, theta, jnp.sin), 1)
+    return upper - upper.T
+
+
+@jax.jit
+def gravity_forces(p: Pendulum, theta: Float[ArrayLike, " n"]) -> Float[Array, " n"]:
+    r"""Gravity vector $F(\theta)$, Eq. (8): $f_i = g l_i\{m_i b_i\sin(\theta_i + \psi_i) + \bar m_i\sin\theta_i\}$."""
+    theta = jnp.asarray(theta, dtype=jnp.float64)
+    return p.g * p.l * (p.m * p.b * jnp.sin(theta + p.psi) + _mbar(p.m) * jnp.sin(theta))
+
+
+@jax.jit
+def damping_matrix(p: Pendulum) -> Float[Array, "n n"]:
+    r"""Linear damping matrix $C$, Eq. (26): tridiagonal, $c_{ii} = \hat c_i + \hat c_{i+1}$,
+    $c_{i,i+1} = c_{i+1,i} = -\hat c_{i+1}$, $\hat c_{n+1} = 0$."""
+    c_next = jnp.concatenate([p.c_hat[1:], jnp.zeros(1)])
+    off = -p.c_hat[1:]
+    return jnp.diag(p.c_hat + c_next) + jnp.diag(off, 1) + jnp.diag(off, -1)
+
+
+def _relative_rates(thetadot: Array) -> Array:
+    return thetadot - jnp.concatenate([jnp.zeros(1), thetadot[:-1]])
+
+
+def _hinge_to_generalized(t: Array) -> Array:
+    """Virtual work of hinge torques $t_i$ (hinge $i$ between bodies $i-1$ and $i$): $t_i - t_{i+1}$."""
+    return t - jnp.concatenate([t[1:], jnp.zeros(1)])
+
+
+@jax.jit
+def cubic_damping(p: Pendulum, thetadot: Float[ArrayLike, " n"]) -> Float[Array, " n"]:
+    r"""Cubic damping vector $D(\dot\theta)$, Eq. (27):
+    $d_i = \hat d_i(\dot\theta_i - \dot\theta_{i-1})^3 - \hat d_{i+1}(\dot\theta_{i+1} - \dot\theta_i)^3$."""
+    w = _relative_rates(jnp.asarray(thetadot, dtype=jnp.float64))
+    return _hinge_to_generalized(p.d_hat * w**3)
+
+
+@jax.jit
+def hinge_torques(p: Pendulum, thetadot: Float[ArrayLike, " n"]) -> Float[Array, " n"]:
+    r"""Dissipative torque at each hinge, Eq. (24): $\hat c_i\Delta\omega_i + \hat d_i\Delta\omega_i^3$."""
+    w = _relative_rates(jnp.asarray(thetadot, dtype=jnp.float64))
+    return p.c_hat * w + p.d_hat * w**3
+
+
+@jax.jit
+def damping_forces(p: Pendulum, thetadot: Float[ArrayLike, " n"]) -> Float[Array, " n"]:
+    r"""Generalised damping force $C\dot\theta + D(\dot\theta)$ (Eqs. 25–27)."""
+    return _hinge_to_generalized(hinge_torques(p, thetadot))
+
+
+@jax.jit
+def dissipation_rate(p: Pendulum, thetadot: Float[ArrayLike, " n"]) -> Float[Array, ""]:
+    r"""Power dissipated in the hinges, $\sum_i(\hat c_i\Delta\omega_i^2 + \hat d_i\Delta\omega_i^4) \ge 0$."""
+    w = _relative_rates(jnp.asarray(thetadot, dtype=jnp.float64))
+    return jnp.sum(p.c_hat * w**2 + p.d_hat * w**4)
+
+
+@jax.jit
+def generalized_forces(
+    p: Pendulum, theta: Float[ArrayLike, " n"], thetadot: Float[ArrayLike, " n"]
+) -> Float[Array, " n"]:
+    r"""$Q(\theta, \dot\theta) = -\{S[\dot\theta]^2 + C\dot\theta + D + F\}$, Eq. (29)."""
+    theta = jnp.asarray(theta, dtype=jnp.float64)
+    thetadot = jnp.asarray(thetadot, dtype=jnp.float64)
+    s = coriolis_matrix(p, theta)
+    return -(s @ thetadot**2 + damping_forces(p, thetadot) + gravity_forces(p, theta))
+
+
+@jax.custom_jvp
+def spd_solve(a: Float[Array, "n n"], rhs: Float[Array, "n ..."]) -> Float[Array, "n ..."]:
+    r"""Solve $a x = \mathrm{rhs}$ for symmetric positive definite $a$ by Cholesky.
+
+    Its JVP, $\dot x = a^{-1}(\dot{\mathrm{rhs}} - \dot a x)$, reuses the one factorisation:
+    differentiating through `cholesky` itself costs ~50× more under `jacfwd` (NOTES.md).
+    """
+    return jsl.cho_solve(jsl.cho_factor(a, lower=True), rhs)
+
+
+@spd_solve.defjvp
+def _spd_solve_jvp(primals, tangents):
+    a, rhs = primals
+    da, drhs = tangents
+    factor = jsl.cho_factor(a, lower=True)
+    x = jsl.cho_solve(factor, rhs)
+    return x, jsl.cho_solve(factor, drhs - da @ x)
+
+
+@jax.jit
+def forward_dynamics(
+    p: Pendulum,
+    theta: Float[ArrayLike, " n"],
+    thetadot: Float[ArrayLike, " n"],
+    tau: Float[ArrayLike, " n"] | None = None,
+) -> Float[Array, " n"]:
+    r"""Angular accelerations $\ddot\theta = M^{-1}(Q + \tau)$ (Eq. 29), by Cholesky.
+
+    `tau` is the generalised control torque ($Q^C$, or $Q^C + Q^u$), zero if omitted.
+    """
+    theta = jnp.asarray(theta, dtype=jnp.float64)
+    q = generalized_forces(p, theta, thetadot)
+    if tau is not None:
+        q = q + jnp.asarray(tau, dtype=jnp.float64)
+    return spd_solve(mass_matrix(p, theta), q)
+
+
+@jax.jit
+def kinetic_energy(
+    p: Pendulum, theta: Float[ArrayLike, " n"], thetadot: Float[ArrayLike, " n"]
+) -> Float[Array, ""]:
+    r"""$T = \tfrac12\dot\theta^T M(\theta)\dot\theta$."""
+    thetadot = jnp.asarray(thetadot, dtype=jnp.float64)
+    return 0.5 * thetadot @ mass_matrix(p, theta) @ thetadot
+
+
+@jax.jit
+def potential_energy(p: Pendulum, theta: Float[ArrayLike, " n"]) -> Float[Array, ""]:
+    r"""Gravitational potential $U = \sum_i m_i g y_i$ of the CMs (Eq. 12), zero at the pivot height."""
+    return p.g * jnp.sum(p.m * cm_positions(p, theta)[:, 1])
+
+
+@jax.jit
+def energy(
+    p: Pendulum, theta: Float[ArrayLike, " n"], thetadot: Float[ArrayLike, " n"]
+) -> Float[Array, ""]:
+    """Total mechanical energy $T + U$; conserved when undamped and uncontrolled."""
+    return kinetic_energy(p, theta, thetadot) + potential_energy(p, theta)
+
+
+@jax.jit
+def hinge_positions(p: Pendulum, theta: Float[ArrayLike, " n"]) -> Float[Array, "n+1 2"]:
+    r"""Positions of the pivot O, the hinges $O_1 \dots O_{n-1}$ and the tip $O_n$ (Fig. 1)."""
+    theta = jnp.asarray(theta, dtype=jnp.float64)
+    seg = p.l[:, None] * jnp.stack([jnp.sin(theta), -jnp.cos(theta)], axis=-1)
+    return jnp.concatenate([jnp.zeros((1, 2)), jnp.cumsum(seg, axis=0)])
+
+
+@jax.jit
+def cm_positions(p: Pendulum, theta: Float[ArrayLike, " n"]) -> Float[Array, "n 2"]:
+    r"""Centre-of-mass positions $(x_i, y_i)$, Eq. (12): upper hinge + $b_i l_i$ at angle $\theta_i + \psi_i$."""
+    theta = jnp.asarray(theta, dtype=jnp.float64)
+    phi = theta + p.psi
+    off = (p.b * p.l)[:, None] * jnp.stack([jnp.sin(phi), -jnp.cos(phi)], axis=-1)
+    return hinge_positions(p, theta)[:-1] + off
