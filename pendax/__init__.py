@@ -33,3 +33,7 @@ from ._pendulum import PAPER_ACTUAL_DENSITIES as PAPER_ACTUAL_DENSITIES
 from ._pendulum import PAPER_DENSITY as PAPER_DENSITY
 from ._pendulum import Pendulum as Pendulum
 from ._pendulum import paper_pendulum as paper_pendulum
+from ._solver import AbstractRosenbrock as AbstractRosenbrock
+from ._solver import Rodas4 as Rodas4
+from ._solver import Rodas5P as Rodas5P
+from ._solver import rosenbrock_stats as rosenbrock_stats

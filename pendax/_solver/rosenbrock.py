@@ -1,0 +1,362 @@
+"""Linearly-implicit Rosenbrock(-Wanner) solvers on diffrax's solver API.
+
+Implements the *W-transformed* Rosenbrock formulation of Hairer & Wanner, *Solving ODEs II*
+(2nd ed.), Sect. IV.7 (cf. Eq. 7.25): with `W = I/(h γ) - J`,
+
+    W U_i = f(t0 + c_i h, y0 + Σ_{j<i} a_ij U_j) + h d_i ∂f/∂t + Σ_{j<i} (C_ij / h) U_j,
+    y1 = y0 + Σ_i b_i U_i,
+
+where `J = ∂f/∂y(t0, y0)` and `∂f/∂t(t0, y0)` are evaluated once per step and `W` is
+LU-factorised once per step. The coefficients (a, C, c, d, γ and the dense-output matrix H)
+are those of OrdinaryDiffEq.jl (SciML), `lib/OrdinaryDiffEqRosenbrock/src/
+rosenbrock_tableaus.jl` (`Rodas4Tableau`, `Rodas5PTableau`), with the stage structure of
+`rosenbrock_perform_step.jl` and the dense output of `rosenbrock_interpolants.jl` /
+`stiff_addsteps.jl`.
+"""
+
+import dataclasses
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any, ClassVar
+
+import diffrax
+import jax
+import jax.flatten_util as jfu
+import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+import jax.tree_util as jtu
+import numpy as np
+
+if TYPE_CHECKING:
+    from typing import ClassVar as AbstractClassVar
+else:
+    from equinox import AbstractClassVar
+
+__all__ = [
+    "AbstractRosenbrock",
+    "RosenbrockInterpolation",
+    "RosenbrockTableau",
+    "Rodas4",
+    "Rodas5P",
+    "rosenbrock_stats",
+]
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class RosenbrockTableau:
+    """Coefficients of an `s`-stage Rosenbrock method in the W-transformed form.
+
+    - `gamma`: diagonal coefficient γ.
+    - `a` (s, s): strictly lower; stage input `u_i = y0 + Σ_j a_ij U_j`.
+    - `C` (s, s): strictly lower; coupling `Σ_j C_ij U_j / h` on the right-hand side.
+    - `c` (s,): stage times `t0 + c_i h`.
+    - `d` (s,): coefficients of `h ∂f/∂t` (`d_i = Σ_j γ_ij`).
+    - `b` (s,): `y1 = y0 + Σ_i b_i U_i`.
+    - `b_error` (s,): `y1 - ŷ1 = Σ_i b_error_i U_i` (embedded method difference).
+    - `H` (q, s): dense output; `k_l = Σ_i H_li U_i`, and with θ = (t - t0)/h,
+      `y(θ) = (1-θ) y0 + θ (y1 + (1-θ)(k_0 + θ (k_1 + θ (... + θ k_{q-1}))))`.
+    """
+
+    gamma: float
+    a: np.ndarray
+    C: np.ndarray
+    c: np.ndarray
+    d: np.ndarray
+    b: np.ndarray
+    b_error: np.ndarray
+    H: np.ndarray
+    order: int
+    embedded_order: int
+
+    @property
+    def num_stages(self) -> int:
+        return len(self.c)
+
+
+def _stiffly_accurate_tableau(*, gamma, a_rows, C_rows, c_inner, d_inner, H, order, embedded):
+    """Build a Rodas-type tableau from the OrdinaryDiffEq coefficient listing.
+
+    `a_rows` are the rows a_2..a_m of the explicit stage inputs (row m evaluated at c = 1).
+    The remaining stages follow the stiffly accurate pattern of OrdinaryDiffEq's
+    `perform_step!`: `u_{i+1} = u_i + U_i` (at t0 + h), and `y1 = u_s + U_s`, so the
+    embedded solution is `u_s` and the error estimate is `U_s`.
+    """
+    s = len(C_rows) + 1
+    a = np.zeros((s, s))
+    for i, row in enumerate(a_rows, start=1):
+        a[i, : len(row)] = row
+    m = len(a_rows)  # index of the last "explicit" stage input row
+    for i in range(m + 1, s):
+        a[i] = a[i - 1]
+        a[i, i - 1] = 1.0
+    C = np.zeros((s, s))
+    for i, row in enumerate(C_rows, start=1):
+        C[i, : len(row)] = row
+    c = np.ones(s)
+    c[0] = 0.0
+    c[1 : 1 + len(c_inner)] = c_inner
+    d = np.zeros(s)
+    d[: len(d_inner)] = d_inner
+    b = a[s - 1].copy()
+    b[s - 1] = 1.0
+    b_error = np.zeros(s)
+    b_error[s - 1] = 1.0
+    H = np.asarray(H, dtype=np.float64)
+    assert H.shape[1] == s
+    return RosenbrockTableau(
+        gamma=gamma, a=a, C=C, c=c, d=d, b=b, b_error=b_error, H=H,
+        order=order, embedded_order=embedded,
+    )  # fmt: skip
+
+
+# Steinebach (2023), BIT Numer. Math. 63:27; coefficients as in OrdinaryDiffEq.jl
+# `Rodas5PTableau` (lib/OrdinaryDiffEqRosenbrock/src/rosenbrock_tableaus.jl).
+_RODAS5P = _stiffly_accurate_tableau(
+    gamma=0.21193756319429014,
+    a_rows=[
+        [3.0],
+        [2.849394379747939, 0.45842242204463923],
+        [-6.954028509809101, 2.489845061869568, -10.358996098473584],
+        [2.8029986275628964, 0.5072464736228206, -0.3988312541770524, -0.04721187230404641],
+        [-7.502846399306121, 2.561846144803919, -11.627539656261098,
+         -0.18268767659942256, 0.030198172008377946],
+    ],
+    C_rows=[
+        [-14.155112264123755],
+        [-17.97296035885952, -2.859693295451294],
+        [147.12150275711716, -1.41221402718213, 71.68940251302358],
+        [165.43517024871676, -0.4592823456491126, 42.90938336958603, -5.961986721573306],
+        [24.854864614690072, -3.0009227002832186, 47.4931110020768, 5.5814197821558125,
+         -0.6610691825249471],
+        [30.91273214028599, -3.1208243349937974, 77.79954646070892, 34.28646028294783,
+         -19.097331116725623, -28.087943162872662],
+        [37.80277123390563, -3.2571969029072276, 112.26918849496327, 66.9347231244047,
+         -40.06618937091002, -54.66780262877968, -9.48861652309627],
+    ],
+    c_inner=[0.6358126895828704, 0.4095798393397535, 0.9769306725060716, 0.4288403609558664],
+    d_inner=[0.21193756319429014, -0.42387512638858027, -0.3384627126235924,
+             1.8046452872882734, 2.325825639765069],
+    H=[
+        [25.948786856663858, -2.5579724845846235, 10.433815404888879, -2.3679251022685204,
+         0.524948541321073, 1.1241088310450404, 0.4272876194431874, -0.17202221070155493],
+        [-9.91568850695171, -0.9689944594115154, 3.0438037242978453, -24.495224566215796,
+         20.176138334709044, 15.98066361424651, -6.789040303419874, -6.710236069923372],
+        [11.419903575922262, 2.8879645146136994, 72.92137995996029, 80.12511834622643,
+         -52.072871366152654, -59.78993625266729, -0.15582684282751913, 4.883087185713722],
+    ],
+    order=5,
+    embedded=4,
+)  # fmt: skip
+
+# Hairer & Wanner RODAS (order 4(3)); coefficients as in OrdinaryDiffEq.jl `Rodas4Tableau`.
+_RODAS4 = _stiffly_accurate_tableau(
+    gamma=0.25,
+    a_rows=[
+        [1.544],
+        [0.9466785280815826, 0.2557011698983284],
+        [3.314825187068521, 2.896124015972201, 0.9986419139977817],
+        [1.221224509226641, 6.019134481288629, 12.53708332932087, -0.6878860361058950],
+    ],
+    C_rows=[
+        [-5.6688],
+        [-2.430093356833875, -0.2063599157091915],
+        [-0.1073529058151375, -9.594562251023355, -20.47028614809616],
+        [7.496443313967647, -10.24680431464352, -33.99990352819905, 11.70890893206160],
+        [8.083246795921522, -7.981132988064893, -31.52159432874371, 16.31930543123136,
+         -6.058818238834054],
+    ],
+    c_inner=[0.386, 0.21, 0.63],
+    d_inner=[0.25, -0.1043, 0.1035, -0.03620000000000023],
+    H=[
+        [10.12623508344586, -7.487995877610167, -34.80091861555747, -7.992771707568823,
+         1.025137723295662, 0.0],
+        [-0.6762803392801253, 6.087714651680015, 16.43084320892478, 24.76722511418386,
+         -6.594389125716872, 0.0],
+    ],
+    order=4,
+    embedded=3,
+)  # fmt: skip
+
+
+def _linear_rescale(t0, t, t1):
+    """(t - t0) / (t1 - t0), returning 0 (with zero gradients) when t0 == t1."""
+    cond = t0 == t1
+    return jnp.where(cond, 0, t - t0) / jnp.where(cond, 1, t1 - t0)
+
+
+class RosenbrockInterpolation(diffrax.AbstractLocalInterpolation):
+    """Continuous extension of a Rodas step (Hairer–Wanner / OrdinaryDiffEq form).
+
+    With θ = (t - t0)/(t1 - t0) and `k` holding the `q` stage combinations `H U`:
+    `y(θ) = (1-θ) y0 + θ (y1 + (1-θ)(k_0 + θ (k_1 + ... + θ k_{q-1})))`.
+    """
+
+    t0: Any
+    t1: Any
+    y0: Any
+    y1: Any
+    k: Any  # PyTree like y with a leading axis of length q.
+
+    def evaluate(self, t0, t1=None, left: bool = True):
+        del left
+        if t1 is not None:
+            return jtu.tree_map(lambda a, b: a - b, self.evaluate(t1), self.evaluate(t0))
+        th = _linear_rescale(self.t0, t0, self.t1)
+
+        def _eval(y0, y1, k):
+            th_ = jnp.asarray(th, dtype=jnp.result_type(y0))
+            inner = k[-1]
+            for j in range(k.shape[0] - 2, -1, -1):
+                inner = k[j] + th_ * inner
+            return (1 - th_) * y0 + th_ * (y1 + (1 - th_) * inner)
+
+        return jtu.tree_map(_eval, self.y0, self.y1, self.k)
+
+
+class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
+    r"""Generic linearly-implicit Rosenbrock method with an exact Jacobian.
+
+    Per step: one `jax.jacfwd` of the vector field w.r.t. the (ravelled) state, augmented
+    with one extra tangent for $\partial f/\partial t$; one LU factorisation
+    (`jax.scipy.linalg.lu_factor`) of $I/\gamma - hJ$ reused by all stages; and `s`
+    right-hand-side evaluations (`s` = number of stages; the first one is the primal of the
+    Jacobian pass). The error estimate is the difference to the embedded method. Non-finite
+    stage values give `y_error = inf` (the adaptive controller rejects the step) and
+    `RESULTS.singular` (reported only if the step is kept, e.g. with constant steps).
+
+    Only ODEs (`diffrax.ODETerm`, or any term whose `vf_prod` is linear in `dt`) are
+    supported; `y` may be any PyTree of floating arrays.
+    """
+
+    tableau: AbstractClassVar[RosenbrockTableau]
+    term_structure: ClassVar = diffrax.AbstractTerm
+    interpolation_cls: ClassVar[Callable[..., RosenbrockInterpolation]] = RosenbrockInterpolation
+
+    def order(self, terms):
+        del terms
+        return self.tableau.order
+
+    def error_order(self, terms):
+        del terms
+        return self.tableau.embedded_order + 1
+
+    def init(self, terms, t0, t1, y0, args):
+        del terms, t0, t1, y0, args
+        return None
+
+    def func(self, terms, t0, y0, args):
+        return terms.vf(t0, y0, args)
+
+    def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
+        del solver_state, made_jump
+        tab = self.tableau
+        s = tab.num_stages
+        control = terms.contr(t0, t1)
+        y0_flat, unravel = jfu.ravel_pytree(y0)
+        dtype = y0_flat.dtype
+        n = y0_flat.shape[0]
+        t0 = jnp.asarray(t0, dtype=dtype)
+        h = jnp.asarray(t1, dtype=dtype) - t0
+
+        # g(t, y) = f(t, y) * h (via vf_prod, so that wrapped/reversed terms work). The
+        # W-transformed scheme multiplied through by h reads
+        #   (I/γ - ∂g/∂y) U_i = g(t_i, u_i) + h d_i ∂g/∂t + Σ_j C_ij U_j.
+        def g(t, y_flat):
+            out = terms.vf_prod(t, unravel(y_flat), args, control)
+            return jfu.ravel_pytree(out)[0].astype(dtype)
+
+        def g_aug(z):
+            out = g(z[0], z[1:])
+            return out, out
+
+        z0 = jnp.concatenate([t0[None], y0_flat])
+        jac_aug, g0 = jax.jacfwd(g_aug, has_aux=True)(z0)
+        g_t = jac_aug[:, 0]
+        g_y = jac_aug[:, 1:]
+        lu_piv = jsl.lu_factor(jnp.eye(n, dtype=dtype) / tab.gamma - g_y)
+
+        ks = []
+        for i in range(s):
+            if i == 0:
+                gi = g0
+            else:
+                ui = y0_flat
+                for j in range(i):
+                    if tab.a[i, j] != 0:
+                        ui = ui + tab.a[i, j] * ks[j]
+                gi = g(t0 + tab.c[i] * h, ui)
+            rhs = gi
+            if tab.d[i] != 0:
+                rhs = rhs + (tab.d[i] * h) * g_t
+            for j in range(i):
+                if tab.C[i, j] != 0:
+                    rhs = rhs + tab.C[i, j] * ks[j]
+            ks.append(jsl.lu_solve(lu_piv, rhs))
+        K = jnp.stack(ks)  # (s, n)
+
+        y1_flat = y0_flat + jnp.asarray(tab.b, dtype) @ K
+        err_flat = jnp.asarray(tab.b_error, dtype) @ K
+        k_dense = jnp.asarray(tab.H, dtype) @ K  # (q, n)
+
+        finite = jnp.all(jnp.isfinite(K))
+        err_flat = jnp.where(finite, err_flat, jnp.inf)
+        result = diffrax.RESULTS.where(finite, diffrax.RESULTS.successful, diffrax.RESULTS.singular)
+
+        y1 = unravel(y1_flat)
+        y_error = unravel(err_flat)
+        dense_info = dict(y0=y0, y1=y1, k=jax.vmap(unravel)(k_dense))
+        return y1, y_error, dense_info, None, result
+
+
+class Rodas5P(AbstractRosenbrock):
+    r"""Rodas5P: 8-stage, order 5(4), L-stable, stiffly accurate Rosenbrock method with an
+    order-4 dense output.
+
+    G. Steinebach, "Construction of Rosenbrock–Wanner method Rodas5P and numerical
+    benchmarks within the Julia Differential Equations package", *BIT Numer. Math.* 63, 27
+    (2023). Coefficients (W-transformed form, Hairer–Wanner IV.7 Eq. 7.25) and dense-output
+    matrix from OrdinaryDiffEq.jl, `lib/OrdinaryDiffEqRosenbrock/src/rosenbrock_tableaus.jl`
+    (`Rodas5PTableau`).
+
+    Cost per step: 8 RHS evaluations, one Jacobian (`jax.jacfwd`, with ∂f/∂t as one extra
+    tangent), one LU factorisation, 8 triangular solves.
+    """
+
+    tableau: ClassVar[RosenbrockTableau] = _RODAS5P
+
+
+class Rodas4(AbstractRosenbrock):
+    r"""Rodas4: 6-stage, order 4(3), L-stable, stiffly accurate Rosenbrock method (Hairer &
+    Wanner's code RODAS, *Solving ODEs II*) with an order-3 dense output.
+
+    Coefficients and dense-output matrix from OrdinaryDiffEq.jl,
+    `lib/OrdinaryDiffEqRosenbrock/src/rosenbrock_tableaus.jl` (`Rodas4Tableau`).
+
+    Cost per step: 6 RHS evaluations, one Jacobian, one LU factorisation, 6 triangular
+    solves.
+    """
+
+    tableau: ClassVar[RosenbrockTableau] = _RODAS4
+
+
+def rosenbrock_stats(solver: AbstractRosenbrock, sol: diffrax.Solution) -> dict[str, Any]:
+    """Work counters of a `diffeqsolve` made with a Rosenbrock solver.
+
+    Every attempted step (accepted or rejected) costs exactly `s` RHS evaluations
+    (`s = solver.tableau.num_stages`: 8 for Rodas5P, 6 for Rodas4), one Jacobian (a
+    `jax.jacfwd` with `n + 1` tangents, the extra one giving ∂f/∂t) and one LU
+    factorisation, so all counts follow from `sol.stats`. Not counted: the two `solver.func`
+    calls diffrax makes to pick the initial step when `dt0=None`.
+
+    Returns a dict with `steps`, `steps_accepted`, `steps_rejected`, `rhs_evaluations`,
+    `jacobian_evaluations`, `lu_factorisations` (JAX/NumPy integers, batched under `vmap`).
+    """
+    stats = sol.stats
+    steps = stats["num_steps"]
+    return dict(
+        steps=steps,
+        steps_accepted=stats["num_accepted_steps"],
+        steps_rejected=stats["num_rejected_steps"],
+        rhs_evaluations=solver.tableau.num_stages * steps,
+        jacobian_evaluations=steps,
+        lu_factorisations=steps,
+    )

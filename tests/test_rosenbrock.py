@@ -1,0 +1,281 @@
+"""Tests for the Rosenbrock (Rodas) solvers in `pendax._solver`."""
+
+import dataclasses
+from typing import ClassVar
+
+import diffrax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+import pendax  # noqa: F401  (enables float64)
+from pendax._solver import Rodas4, Rodas5P, rosenbrock_stats
+from pendax._solver.rosenbrock import AbstractRosenbrock
+
+
+def _solve(solver, f, y0, t1, *, dt0=None, rtol=None, atol=None, ts=None, args=None, **kw):
+    controller = (
+        diffrax.ConstantStepSize() if rtol is None else diffrax.PIDController(rtol=rtol, atol=atol)
+    )
+    saveat = diffrax.SaveAt(ts=ts) if ts is not None else diffrax.SaveAt(t1=True)
+    kw.setdefault("max_steps", 100_000)
+    return diffrax.diffeqsolve(
+        diffrax.ODETerm(f), solver, 0.0, t1, dt0, y0, args,
+        stepsize_controller=controller, saveat=saveat, **kw,
+    )  # fmt: skip
+
+
+def _slope(dts, errs):
+    return np.polyfit(np.log(dts), np.log(errs), 1)[0]
+
+
+# Non-stiff nonlinear problem with a closed-form solution: r' = r(1 - r^2), theta' = 1.
+def _cycle(t, y, args):
+    r2 = y[0] ** 2 + y[1] ** 2
+    return jnp.stack([-y[1] + y[0] * (1 - r2), y[0] + y[1] * (1 - r2)])
+
+
+def _cycle_exact(t, r0=0.5):
+    t = np.asarray(t)
+    r = 1 / np.sqrt(1 + (1 / r0**2 - 1) * np.exp(-2 * t))
+    return np.stack([r * np.cos(t), r * np.sin(t)], axis=-1)
+
+
+_CYCLE_Y0 = jnp.array([0.5, 0.0])
+
+
+@pytest.mark.parametrize(
+    "solver, order, dts",
+    [
+        (Rodas5P(), 5, [0.15, 0.075, 0.0375, 0.01875]),
+        (Rodas4(), 4, [0.15, 0.075, 0.0375, 0.01875]),
+    ],
+)
+def test_convergence_order(solver, order, dts):
+    T = 3.0
+    errs = []
+    for dt in dts:
+        sol = _solve(solver, _cycle, _CYCLE_Y0, T, dt0=jnp.asarray(dt), max_steps=200)
+        errs.append(float(jnp.max(jnp.abs(sol.ys[-1] - _cycle_exact(T)))))
+    assert abs(_slope(dts, errs) - order) < 0.3, errs
+    # Embedded error estimate of a single step: local order = embedded order + 1.
+    hs = np.array([0.04, 0.02, 0.01, 0.005])
+    step = jax.jit(
+        lambda h: solver.step(diffrax.ODETerm(_cycle), 0.0, h, _CYCLE_Y0, None, None, False)[1]
+    )
+    est = [float(jnp.max(jnp.abs(step(jnp.asarray(h))))) for h in hs]
+    assert abs(_slope(hs, est) - order) < 0.3, est
+    assert solver.order(None) == order and solver.error_order(None) == order
+
+
+class _Rodas5PNoDt(AbstractRosenbrock):
+    """Rodas5P with the ∂f/∂t coefficients zeroed: must be caught by the test below."""
+
+    tableau: ClassVar = dataclasses.replace(Rodas5P.tableau, d=0 * Rodas5P.tableau.d)
+
+
+def _forced(t, y, args):
+    return -50.0 * (y - jnp.cos(t))
+
+
+def _forced_exact(t):  # y(0) = 0
+    return 50 / 2501 * (50 * np.cos(t) + np.sin(t) - 50 * np.exp(-50 * t))
+
+
+def _forced_errors(solver, dts, T=1.0):
+    errs = []
+    for dt in dts:
+        sol = _solve(solver, _forced, jnp.array([0.0]), T, dt0=jnp.asarray(dt), max_steps=200)
+        errs.append(float(jnp.abs(sol.ys[-1, 0] - _forced_exact(T))))
+    return np.array(errs)
+
+
+def test_non_autonomous():
+    dts = [0.1, 0.05, 0.025, 0.0125]
+    errs = _forced_errors(Rodas5P(), dts)
+    # Mildly stiff (h*lambda = -5 .. -0.6): some order reduction, but still ~order 5.
+    assert _slope(dts, errs) > 4.3, errs
+    assert errs[-1] < 1e-11
+    # Negative control: dropping the h*d_i*df/dt term gives an O(h^2) method.
+    bad = _forced_errors(_Rodas5PNoDt(), dts[-1:])
+    assert bad[-1] > 1e4 * errs[-1]
+
+
+def _rober(t, y, args):
+    k1, k2, k3 = args
+    y1, y2, y3 = y[0], y[1], y[2]
+    return jnp.stack([-k1 * y1 + k2 * y2 * y3, k1 * y1 - k2 * y2 * y3 - k3 * y2**2, k3 * y2**2])
+
+
+_ROBER_ARGS = (0.04, 1e4, 3e7)
+
+
+@pytest.mark.parametrize("solver", [Rodas5P(), Rodas4()])
+def test_robertson_and_dense_output(solver):
+    ts = np.concatenate([[0.0], np.logspace(-6, 5, 23)])
+
+    ref = solve_ivp(
+        lambda t, y: [
+            -0.04 * y[0] + 1e4 * y[1] * y[2],
+            0.04 * y[0] - 1e4 * y[1] * y[2] - 3e7 * y[1] ** 2,
+            3e7 * y[1] ** 2,
+        ],
+        (0.0, 1e5), [1.0, 0.0, 0.0], method="Radau", rtol=1e-12, atol=1e-16, t_eval=ts,
+    ).y.T  # fmt: skip
+    rtol, atol = 1e-8, 1e-12
+    sol = _solve(solver, _rober, jnp.array([1.0, 0.0, 0.0]), 1e5, rtol=rtol, atol=atol,
+                 ts=jnp.asarray(ts), args=_ROBER_ARGS)  # fmt: skip
+    assert diffrax.is_successful(sol.result)
+    ys = np.asarray(sol.ys)
+    # Final value: relative error within a band of the requested tolerance.
+    relerr = np.abs(ys[-1] - ref[-1]) / np.abs(ref[-1])
+    assert np.all(relerr < 100 * rtol), relerr
+    # Dense output at 24 log-spaced times (most fall strictly inside steps).
+    err = np.abs(ys - ref) / (atol + rtol * np.abs(ref))
+    assert np.max(err) < 300, np.max(err)
+    np.testing.assert_allclose(ys.sum(axis=1), 1.0, rtol=0, atol=1e-12)
+    st = rosenbrock_stats(solver, sol)
+    assert int(st["steps"]) == int(sol.stats["num_steps"]) < 1000
+    assert int(st["steps_accepted"]) + int(st["steps_rejected"]) == int(st["steps"])
+    assert int(st["rhs_evaluations"]) == solver.tableau.num_stages * int(st["steps"])
+    assert int(st["jacobian_evaluations"]) == int(st["lu_factorisations"]) == int(st["steps"])
+
+
+def test_van_der_pol_stiff():
+    # Stiff scaling of Van der Pol (mu = 1e3, eps = 1/mu^2 = 1e-6), t in [0, 2] (about one
+    # period, with two fast relaxation jumps), as in Hairer & Wanner II / the Bari IVP test
+    # set "vdpol". Reference digits as published there (the test set lists y2 in units of
+    # 1e-3); SciPy Radau at rtol = atol = 1e-12 gives (1.70616773217042, -0.89280970102487).
+    eps = 1e-6
+
+    def vdp(t, y, args):
+        return jnp.stack([y[1], ((1 - y[0] ** 2) * y[1] - y[0]) / eps])
+
+    ref = np.array([1.706167732170469, -0.8928097010248125])
+    rtol = atol = 1e-8
+    sol = _solve(Rodas5P(), vdp, jnp.array([2.0, 0.0]), 2.0, rtol=rtol, atol=atol)
+    assert diffrax.is_successful(sol.result)
+    err = np.abs(np.asarray(sol.ys[-1]) - ref) / (atol + rtol * np.abs(ref))
+    assert np.max(err) < 100, err
+    assert int(sol.stats["num_steps"]) < 3000
+
+
+def test_hires():
+    def hires(t, y, args):
+        return jnp.stack([
+            -1.71 * y[0] + 0.43 * y[1] + 8.32 * y[2] + 0.0007,
+            1.71 * y[0] - 8.75 * y[1],
+            -10.03 * y[2] + 0.43 * y[3] + 0.035 * y[4],
+            8.32 * y[1] + 1.71 * y[2] - 1.12 * y[3],
+            -1.745 * y[4] + 0.43 * y[5] + 0.43 * y[6],
+            -280 * y[5] * y[7] + 0.69 * y[3] + 1.71 * y[4] - 0.43 * y[5] + 0.69 * y[6],
+            280 * y[5] * y[7] - 1.81 * y[6],
+            -280 * y[5] * y[7] + 1.81 * y[6],
+        ])  # fmt: skip
+
+    # Bari IVP test set `hiressol` (RADAU5, rtol = atol = 1.1e-18 on a Cray C90).
+    ref = np.array([
+        0.7371312573325668e-3, 0.1442485726316185e-3, 0.5888729740967575e-4,
+        0.1175651343283149e-2, 0.2386356198831331e-2, 0.6238968252742796e-2,
+        0.2849998395185769e-2, 0.2850001604814231e-2,
+    ])  # fmt: skip
+    y0 = jnp.array([1.0, 0, 0, 0, 0, 0, 0, 0.0057])
+    rtol, atol = 1e-9, 1e-12
+    sol = _solve(Rodas5P(), hires, y0, 321.8122, rtol=rtol, atol=atol)
+    assert diffrax.is_successful(sol.result)
+    relerr = np.abs(np.asarray(sol.ys[-1]) - ref) / ref
+    assert np.max(relerr) < 300 * rtol, relerr
+
+
+def test_dense_output_evaluate():
+    rtol = atol = 1e-9
+    ts = jnp.linspace(0.0, 4.0, 41)
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(_cycle), Rodas5P(), 0.0, 4.0, None, _CYCLE_Y0,
+        stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol),
+        saveat=diffrax.SaveAt(ts=ts, dense=True),
+    )  # fmt: skip
+    n_steps = int(sol.stats["num_accepted_steps"])
+    # Steps of ~0.03: a linear (or wrong-coefficient) interpolant would be off by ~1e-4.
+    assert 20 < n_steps < 300
+    exact = _cycle_exact(np.asarray(ts))
+    assert np.max(np.abs(np.asarray(sol.ys) - exact)) < 50 * rtol
+    tq = jnp.linspace(0.013, 3.99, 97)
+    yq = jax.vmap(sol.evaluate)(tq)
+    assert np.max(np.abs(np.asarray(yq) - _cycle_exact(np.asarray(tq)))) < 50 * rtol
+    # Interpolant ends match the step values (continuity across steps).
+    t_knots = np.asarray(sol.interpolation.ts)[1:n_steps]
+    left = np.asarray(jax.vmap(lambda t: sol.evaluate(t, left=True))(t_knots))
+    assert np.max(np.abs(left - _cycle_exact(t_knots))) < 50 * rtol
+
+
+def test_pytree_state_and_vmap():
+    # State as a PyTree; batch over y0 and args; must equal per-sample solves.
+    def f(t, y, args):
+        k = args
+        yy = jnp.concatenate([y["a"], y["b"][None]])
+        return {"a": _rober(t, yy, (k, 1e4, 3e7))[:2], "b": _rober(t, yy, (k, 1e4, 3e7))[2]}
+
+    def solve(y0, k):
+        return _solve(Rodas5P(), f, y0, 100.0, rtol=1e-8, atol=1e-12, args=k,
+                      ts=jnp.array([1e-3, 1.0, 100.0])).ys  # fmt: skip
+
+    y0s = {"a": jnp.array([[1.0, 0.0], [0.9, 1e-6], [0.5, 0.0]]), "b": jnp.array([0.0, 0.1, 0.5])}
+    ks = jnp.array([0.04, 0.03, 0.06])
+    batched = jax.jit(jax.vmap(solve))(y0s, ks)
+    solve_j = jax.jit(solve)
+    for i in range(3):
+        yi = jax.tree_util.tree_map(lambda x, i=i: x[i], y0s)
+        single = solve_j(yi, ks[i])
+        for key in ("a", "b"):
+            np.testing.assert_allclose(batched[key][i], single[key], rtol=1e-12, atol=1e-20)
+
+
+def test_gradient_vs_finite_differences():
+    # Stiff Robertson to t = 40: loss depends on all states; grad w.r.t. (k1, k3) and y0.
+    def loss(params, y0):
+        k1, k3 = params
+        sol = _solve(Rodas5P(), _rober, y0, 40.0, rtol=1e-11, atol=1e-15,
+                     args=(k1, 1e4, k3))  # fmt: skip
+        y = sol.ys[-1]
+        return y[0] + 1e4 * y[1] + 0.3 * y[2] ** 2
+
+    params = jnp.array([0.04, 3e7])
+    y0 = jnp.array([1.0, 0.0, 0.0])
+    g_p, g_y = jax.jit(jax.grad(loss, argnums=(0, 1)))(params, y0)
+    loss_j = jax.jit(loss)
+    for i in range(2):
+        h = 1e-4 * params[i]
+        e = jnp.zeros(2).at[i].set(h)
+        fd = (loss_j(params + e, y0) - loss_j(params - e, y0)) / (2 * h)
+        np.testing.assert_allclose(g_p[i], fd, rtol=1e-5)
+    h = 1e-5
+    e = jnp.array([h, 0.0, 0.0])
+    fd = (loss_j(params, y0 + e) - loss_j(params, y0 - e)) / (2 * h)
+    np.testing.assert_allclose(g_y[0], fd, rtol=1e-5)
+
+
+def test_max_steps_no_throw():
+    sol = _solve(Rodas5P(), _rober, jnp.array([1.0, 0.0, 0.0]), 1e5, rtol=1e-8, atol=1e-12,
+                 args=_ROBER_ARGS, max_steps=5, throw=False)  # fmt: skip
+    assert not diffrax.is_successful(sol.result)
+    assert sol.result == diffrax.RESULTS.max_steps_reached
+
+
+def test_singular_linear_system_is_reported():
+    # y' = lam*y with h*lam = 1/gamma makes I/gamma - h*J exactly singular.
+    g = Rodas5P.tableau.gamma
+    lam = 1.0 / (g * 0.5)
+
+    def f(t, y, args):
+        return lam * y
+
+    sol = _solve(Rodas5P(), f, jnp.array([1.0, 2.0]), 1.0, dt0=0.5, throw=False)
+    assert not diffrax.is_successful(sol.result)
+    assert sol.result == diffrax.RESULTS.singular
+    # With adaptive steps the bad step is rejected and the solve recovers.
+    sol = _solve(Rodas5P(), f, jnp.array([1.0, 2.0]), 1.0, dt0=0.5, rtol=1e-6, atol=1e-9)
+    assert diffrax.is_successful(sol.result)
+    np.testing.assert_allclose(sol.ys[-1], np.exp(lam) * np.array([1.0, 2.0]), rtol=1e-4)
