@@ -1,0 +1,210 @@
+r"""Controllers: the fundamental-equation Lyapunov controller (Eqs. 33–36) and the
+sliding-mode add-on for the uncertain system (Eqs. 38–44).
+
+**The singular manifold.** $Q^C = A^T(b - AM^{-1}Q)/(AM^{-1}A^T)$ is $0/0$ where $A = 0$: at the
+end ($V \to 0$) and, in the paper's cases, once early on when $V$ is forced onto its floor
+$c|e|^2/(2a_2)$ (NOTES.md). pendax regularises the $m \times m$ Gram matrix
+$K = G G^T$ (a scalar $d = AM^{-1}A^T$ for one constraint) à la Tikhonov,
+
+$$\lambda = (K^2 + \mu^2 I)^{-1} K (b - AM^{-1}Q), \qquad \mu = \delta\,V,$$
+
+which equals $K^+(b - AM^{-1}Q)$ unless $K \lesssim \delta V$. The guard scales with $V$, so it
+leaves the final convergence ($K \propto V$ as $V \to 0$) untouched; `delta = 1e-12` by
+default (NOTES.md: $10^{-16}$ stalls the solvers, $\ge 10^{-8}$ visibly changes the run).
+Values and gradients are finite everywhere, $A = 0$ and $V = 0$ included.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float
+
+from ._dynamics import generalized_forces, mass_matrix, spd_solve
+from ._lyapunov import AbstractLyapunov, lyapunov_constraint
+from ._pendulum import Pendulum, _concrete
+
+__all__ = [
+    "fundamental_control",
+    "LyapunovController",
+    "SlidingModeController",
+    "ControlDiagnostics",
+]
+
+
+def _safe_ratio(num: Array, den: Array) -> Array:
+    """`num / den`, and 0 where `den == 0`, with finite gradients (the double-`where` trick)."""
+    ok = den > 0
+    return jnp.where(ok, num / jnp.where(ok, den, 1.0), 0.0)
+
+
+def fundamental_control(
+    M: Float[Array, "n n"],
+    Q: Float[Array, " n"],
+    A: Float[Array, "m n"],
+    b: Float[Array, " m"],
+    N: Float[Array, "n n"] | None = None,
+    mu: Float[ArrayLike, ""] = 0.0,
+) -> tuple[Float[Array, " n"], Float[Array, " m"]]:
+    r"""The control force of the fundamental equation, Eq. (34), for constraints $A\ddot\theta = b$.
+
+    $Q^C = N^{-1/2}G^+(b - AM^{-1}Q)$ with $G = AM^{-1}N^{-1/2}$ minimises $Q^{C\,T}NQ^C$ among
+    all forces that satisfy the constraints (Eq. 33). With $W = M^{-1}A^T$ and $Y = N^{-1}W$ this
+    is $Q^C = Y K^+ r$, $K = W^TY = GG^T$, $r = b - AM^{-1}Q$: Cholesky solves only, no inverses.
+    `N=None` means $N = M^{-1}$, where $Y = A^T$ and Eq. (36) results. `mu` is the Tikhonov guard
+    on $K^+$ (module docstring). `A` may have several rows.
+
+    **Returns:** `(Q_c, lam)`, the force and the multipliers $\lambda = K^+ r$ (so
+    $Q^C = Y\lambda$).
+    """
+    A = jnp.atleast_2d(A)
+    b = jnp.atleast_1d(b)
+    rhs = jnp.concatenate([Q[:, None], A.T], axis=1)
+    sol = spd_solve(M, rhs)
+    z, W = sol[:, 0], sol[:, 1:]
+    Y = A.T if N is None else spd_solve(N, W)
+    K = W.T @ Y
+    r = b - A @ z
+    mu2 = jnp.asarray(mu, dtype=jnp.float64) ** 2
+    if A.shape[0] == 1:
+        k = K[0, 0]
+        lam = _safe_ratio(k * r[0], k * k + mu2)[None]
+    else:
+        K = 0.5 * (K + K.T)
+        lam = _tikhonov(K, r, mu2)
+    return Y @ lam, lam
+
+
+def _tikhonov(K: Array, r: Array, mu2: Array) -> Array:
+    """$(K^2 + \\mu^2)^{-1}Kr$ by an eigendecomposition of the symmetric PSD $K$ (zero modes → 0)."""
+    w, U = jnp.linalg.eigh(K)
+    w = jnp.maximum(w, 0.0)
+    # relative floor: modes below round-off of the largest are treated as exact zeros
+    w = jnp.where(w > 1e-14 * jnp.max(w), w, 0.0)
+    return U @ (_safe_ratio(w * (U.T @ r), w * w + mu2))
+
+
+class ControlDiagnostics(eqx.Module):
+    """What the Lyapunov controller sees at one state: `V`, `A`, `b`, `norm_A`, the
+    multiplier `lam` ($\\lambda$, Eq. 36's scalar factor), `Q_c`, the controlled accelerations
+    `thetadd` and the constraint residual `residual` $= A\\ddot\\theta - b$."""
+
+    V: Float[Array, ""]
+    A: Float[Array, " n"]
+    b: Float[Array, ""]
+    norm_A: Float[Array, ""]
+    lam: Float[Array, ""]
+    Q_c: Float[Array, " n"]
+    thetadd: Float[Array, " n"]
+    residual: Float[Array, ""]
+
+
+class LyapunovController(eqx.Module):
+    r"""The nominal controller of Sect. 3: enforce $\dot V = -\alpha V$ at minimum cost $Q^{C\,T}NQ^C$.
+
+    **Fields:**
+
+    - `V`: an `AbstractLyapunov` (e.g. `QuadraticLyapunov`, Eq. 35);
+    - `N`: the weight of Eq. (33): `None` for $N = M^{-1}$ (Eq. 36, the paper's choice and
+      the fast default), a constant SPD `(n, n)` array, or a callable `N(theta) -> (n, n)`;
+    - `delta`: the relative Tikhonov guard of the singular manifold $A = 0$ (module docstring),
+      $\mu = \delta V$; `delta = 0` disables it.
+    """
+
+    V: AbstractLyapunov
+    N: Float[Array, "n n"] | Callable | None = None
+    delta: Float[Array, ""] = eqx.field(
+        default=1e-15, converter=lambda x: jnp.asarray(x, jnp.float64)
+    )
+
+    def __check_init__(self):
+        if not isinstance(self.V, AbstractLyapunov):
+            raise ValueError("V: must be an AbstractLyapunov (e.g. QuadraticLyapunov).")
+        c = _concrete(self.delta)
+        if c is not None and not (c.shape == () and np.isfinite(c) and c >= 0):
+            raise ValueError(f"delta: must be a non-negative scalar, got {c}.")
+        if self.N is not None and not callable(self.N):
+            n = np.asarray(self.N) if _concrete(self.N) is not None else None
+            if n is not None:
+                if n.ndim != 2 or n.shape[0] != n.shape[1]:
+                    raise ValueError(f"N: expected a square matrix, got shape {n.shape}.")
+                if not (np.all(np.isfinite(n)) and np.allclose(n, n.T, rtol=1e-12, atol=0)):
+                    raise ValueError(
+                        "N: must be symmetric positive definite (it is not symmetric)."
+                    )
+                if np.linalg.eigvalsh(0.5 * (n + n.T)).min() <= 0:
+                    raise ValueError(
+                        "N: must be symmetric positive definite (an eigenvalue is <= 0)."
+                    )
+
+    def _weight(self, theta):
+        if self.N is None:
+            return None
+        return self.N(theta) if callable(self.N) else jnp.asarray(self.N, dtype=jnp.float64)
+
+    def diagnostics(
+        self, p: Pendulum, theta: Float[ArrayLike, " n"], thetadot: Float[ArrayLike, " n"]
+    ) -> ControlDiagnostics:
+        """The controller's quantities at one state (see `ControlDiagnostics`)."""
+        theta = jnp.asarray(theta, dtype=jnp.float64)
+        thetadot = jnp.asarray(thetadot, dtype=jnp.float64)
+        M = mass_matrix(p, theta)
+        Q = generalized_forces(p, theta, thetadot)
+        v = self.V(theta, thetadot)
+        A, b = lyapunov_constraint(self.V, theta, thetadot)
+        N = self._weight(theta)
+        Q_c, lam = fundamental_control(M, Q, A, b, N, self.delta * v)
+        if N is not None:
+            Q_c = eqx.error_if(
+                Q_c, ~jnp.all(jnp.isfinite(Q_c)), "N(theta) is not SPD (Q_c is not finite)."
+            )
+        thetadd = spd_solve(M, Q + Q_c)
+        norm_A = jnp.sqrt(jnp.sum(A**2) + 1e-300)
+        return ControlDiagnostics(v, A, b, norm_A, lam[0], Q_c, thetadd, A @ thetadd - b)
+
+    def __call__(
+        self, p: Pendulum, theta: Float[ArrayLike, " n"], thetadot: Float[ArrayLike, " n"]
+    ) -> Float[Array, " n"]:
+        """$Q^C(\\theta, \\dot\\theta)$, Eq. (34) (Eq. 36 when `N is None`)."""
+        return self.diagnostics(p, theta, thetadot).Q_c
+
+
+class SlidingModeController(eqx.Module):
+    r"""The continuous sliding-mode add-on of Sect. 4.1: $Q^u = -\beta s/\varepsilon$ (Eq. 44),
+    $s = \dot e_a + k e_a$ (Eq. 40), $e_a = \theta_a - \theta$ (Eq. 39).
+
+    Inside $\Omega_\varepsilon = \{\|s\| \le \varepsilon\}$ the tracking errors obey Eq. (45):
+    $|e_{a,i}| \le \varepsilon/k$, $|\dot e_{a,i}| \le 2\varepsilon$, provided $\beta$ satisfies
+    Eq. (53). Paper values: $\varepsilon = 10^{-4}$, $k = 10$, $\beta = 10^5$.
+    """
+
+    k: Float[Array, ""] = eqx.field(default=10.0, converter=lambda x: jnp.asarray(x, jnp.float64))
+    eps: Float[Array, ""] = eqx.field(default=1e-4, converter=lambda x: jnp.asarray(x, jnp.float64))
+    beta: Float[Array, ""] = eqx.field(default=1e5, converter=lambda x: jnp.asarray(x, jnp.float64))
+
+    def __check_init__(self):
+        for name in ("k", "eps", "beta"):
+            c = _concrete(getattr(self, name))
+            if c is not None and not (c.shape == () and np.isfinite(c) and c > 0):
+                raise ValueError(f"{name}: must be a positive finite scalar, got {c}.")
+
+    def sliding_variable(self, e: Array, edot: Array) -> Array:
+        """$s = \\dot e_a + k e_a$ (Eq. 40)."""
+        return edot + self.k * e
+
+    def __call__(self, e: Float[Array, " n"], edot: Float[Array, " n"]) -> Float[Array, " n"]:
+        """$Q^u = -\\beta s/\\varepsilon$ (Eq. 44)."""
+        return -self.beta / self.eps * self.sliding_variable(e, edot)
+
+    @property
+    def bound_e(self) -> Float[Array, ""]:
+        """$\\varepsilon/k$, the bound on $|e_{a,i}|$ (Eq. 45)."""
+        return self.eps / self.k
+
+    @property
+    def bound_edot(self) -> Float[Array, ""]:
+        """$2\\varepsilon$, the bound on $|\\dot e_{a,i}|$ (Eq. 45)."""
+        return 2.0 * self.eps

@@ -1,0 +1,148 @@
+r"""Lyapunov functions and the Lyapunov constraint $\dot V = -\alpha V$ (Eqs. 30–32, 35).
+
+Enforcing $\dot V = -\alpha V$ along the motion is the constraint $A\ddot\theta = b$ with
+$A = \partial V/\partial\dot\theta$ and $b = -(\partial V/\partial\theta)\dot\theta - \alpha V$
+(Eqs. 31–32). $A$ and $b$ come from JAX autodiff for every $V$.
+"""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float
+
+from ._pendulum import _concrete
+
+__all__ = ["AbstractLyapunov", "QuadraticLyapunov", "CustomLyapunov", "lyapunov_constraint"]
+
+
+class AbstractLyapunov(eqx.Module):
+    """A Lyapunov function $V(\\theta, \\dot\\theta) \\ge 0$ with a decay rate $\\alpha > 0$."""
+
+    alpha: eqx.AbstractVar[Float[Array, ""]]
+
+    @abc.abstractmethod
+    def __call__(self, theta: Float[Array, " n"], thetadot: Float[Array, " n"]) -> Float[Array, ""]:
+        """$V(\\theta, \\dot\\theta)$."""
+
+
+def _check_alpha(alpha) -> Array:
+    alpha = jnp.asarray(alpha, dtype=jnp.float64)
+    if alpha.shape != ():
+        raise ValueError(f"alpha: expected a scalar, got shape {alpha.shape}.")
+    c = _concrete(alpha)
+    if c is not None and not (np.isfinite(c) and c > 0):
+        raise ValueError(f"alpha: must be positive and finite, got {c}.")
+    return alpha
+
+
+class QuadraticLyapunov(AbstractLyapunov):
+    r"""The quadratic Lyapunov function of Eq. (35), with the cross term corrected (NOTES.md):
+
+    $$V = \tfrac12 a_1 e^Te + \tfrac12 a_2\dot\theta^T\dot\theta + a_{12}\dot\theta^Te,
+    \qquad e = \theta - \theta^{final}.$$
+
+    Positive definite iff $a_1 > 0$ and $a_1a_2 > a_{12}^2$ (then also $a_2 > 0$). The decay
+    rate defaults to $\alpha = 2a_{12}/a_2$, the value that keeps the constraint consistent
+    where $A = 0$ (Sect. 3.2). Exactly $a_2V = \tfrac12|A|^2 + \tfrac12 c|e|^2$ with
+    $c = a_1a_2 - a_{12}^2$: $V$ can only fall to $c|e|^2/(2a_2)$ with $A \ne 0$
+    (NOTES.md, "the singular manifold").
+    """
+
+    a1: Float[Array, ""]
+    a2: Float[Array, ""]
+    a12: Float[Array, ""]
+    theta_f: Float[Array, " n"]
+    alpha: Float[Array, ""]
+
+    def __init__(
+        self,
+        theta_f: ArrayLike,
+        a1: ArrayLike = 1.0,
+        a2: ArrayLike = 1.0,
+        a12: ArrayLike = 0.5,
+        alpha: ArrayLike | None = None,
+        n: int | None = None,
+    ):
+        theta_f = jnp.asarray(theta_f, dtype=jnp.float64)
+        if n is not None:
+            if theta_f.ndim == 0:
+                theta_f = jnp.full((n,), theta_f)
+            if theta_f.shape != (n,):
+                raise ValueError(f"theta_f: expected shape ({n},), got {theta_f.shape}.")
+        if theta_f.ndim != 1 or theta_f.shape[0] == 0:
+            raise ValueError(
+                f"theta_f: expected a 1-d array with one angle per body, got {theta_f.shape}."
+            )
+        a1, a2, a12 = (jnp.asarray(x, dtype=jnp.float64) for x in (a1, a2, a12))
+        for name, x in (("a1", a1), ("a2", a2), ("a12", a12)):
+            if x.shape != ():
+                raise ValueError(f"{name}: expected a scalar, got shape {x.shape}.")
+        c1, c2, c12, cf = (_concrete(x) for x in (a1, a2, a12, theta_f))
+        if cf is not None and not np.all(np.isfinite(cf)):
+            raise ValueError(f"theta_f: must be finite, got {cf}.")
+        if c1 is not None and not (np.isfinite(c1) and c1 > 0):
+            raise ValueError(f"a1: V is positive definite only for a1 > 0, got a1 = {c1}.")
+        if None not in (c1, c2, c12) and not (
+            np.isfinite(c2) and np.isfinite(c12) and c1 * c2 > c12**2
+        ):
+            raise ValueError(
+                f"a1*a2 > a12**2 is required for V to be positive definite, got a1*a2 = {c1 * c2}, "
+                f"a12**2 = {c12**2}."
+            )
+        if c2 is not None and not c2 > 0:
+            raise ValueError(f"a2: must be positive, got {c2}.")
+        self.a1, self.a2, self.a12, self.theta_f = a1, a2, a12, theta_f
+        self.alpha = _check_alpha(2.0 * a12 / a2 if alpha is None else alpha)
+
+    def __call__(self, theta, thetadot):
+        e = theta - self.theta_f
+        return 0.5 * self.a1 * e @ e + 0.5 * self.a2 * thetadot @ thetadot + self.a12 * thetadot @ e
+
+    @property
+    def c(self) -> Float[Array, ""]:
+        """$c = a_1a_2 - a_{12}^2 > 0$."""
+        return self.a1 * self.a2 - self.a12**2
+
+
+class CustomLyapunov(AbstractLyapunov):
+    """A user-supplied Lyapunov function `fn(theta, thetadot) -> scalar` with decay rate `alpha`.
+
+    `fn` must be a JAX-traceable function, positive definite about the target and zero there;
+    its gradients (for $A$ and $b$) come from autodiff. `params` (any pytree, default None) is
+    passed as a third argument when given, so it can be differentiated or vmapped.
+    """
+
+    fn: Callable
+    alpha: Float[Array, ""]
+    params: object = None
+
+    def __init__(self, fn: Callable, alpha: ArrayLike, params: object = None):
+        if not callable(fn):
+            raise ValueError("fn: must be callable as fn(theta, thetadot[, params]).")
+        self.fn = fn
+        self.alpha = _check_alpha(alpha)
+        self.params = params
+
+    def __call__(self, theta, thetadot):
+        v = (
+            self.fn(theta, thetadot)
+            if self.params is None
+            else self.fn(theta, thetadot, self.params)
+        )
+        return jnp.asarray(v, dtype=jnp.float64).reshape(())
+
+
+def lyapunov_constraint(
+    V: AbstractLyapunov, theta: Float[ArrayLike, " n"], thetadot: Float[ArrayLike, " n"]
+) -> tuple[Float[Array, " n"], Float[Array, ""]]:
+    r"""The constraint row $A = \partial V/\partial\dot\theta$ and $b = -(\partial V/\partial\theta)\dot\theta - \alpha V$ (Eq. 32)."""
+    theta = jnp.asarray(theta, dtype=jnp.float64)
+    thetadot = jnp.asarray(thetadot, dtype=jnp.float64)
+    v, (dv_dth, dv_dthd) = jax.value_and_grad(V, argnums=(0, 1))(theta, thetadot)
+    return dv_dthd, -dv_dth @ thetadot - V.alpha * v
