@@ -39,6 +39,9 @@ from ._lyapunov import AbstractLyapunov as AbstractLyapunov
 from ._lyapunov import CustomLyapunov as CustomLyapunov
 from ._lyapunov import QuadraticLyapunov as QuadraticLyapunov
 from ._lyapunov import lyapunov_constraint as lyapunov_constraint
+from ._paper import PAPER_CASES as PAPER_CASES
+from ._paper import PaperCase as PaperCase
+from ._paper import paper_case as paper_case
 from ._pendulum import PAPER_ACTUAL_DENSITIES as PAPER_ACTUAL_DENSITIES
 from ._pendulum import PAPER_DENSITY as PAPER_DENSITY
 from ._pendulum import Pendulum as Pendulum

@@ -1,0 +1,246 @@
+"""Figures in the layout of the paper (Figs. 3–22), the singular-manifold figure, animations.
+
+The only module that imports matplotlib. Every function returns the `Figure` (and saves it
+when given `path`).
+"""
+
+from __future__ import annotations
+
+import matplotlib
+
+if matplotlib.get_backend().lower() not in ("agg", "module://matplotlib_inline.backend_inline"):
+    matplotlib.use("Agg")
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.animation import FuncAnimation, PillowWriter  # noqa: E402
+
+from ._dynamics import hinge_positions  # noqa: E402
+from ._pendulum import Pendulum  # noqa: E402
+
+__all__ = [
+    "plot_angles",
+    "plot_errors",
+    "plot_lyapunov",
+    "plot_torques",
+    "plot_configuration",
+    "plot_singular_manifold",
+    "plot_tracking",
+    "animate",
+]
+
+GROUPS = ((1, 3, 5), (7, 9, 10))
+
+
+def _save(fig, path):
+    if path is not None:
+        fig.savefig(path, dpi=110, bbox_inches="tight")
+        plt.close(fig)
+    return fig
+
+
+def _two_panels(t, y, groups, ylabel, sym, title, path=None, scale=1.0):
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8), sharex=True)
+    t = np.asarray(t)
+    y = np.asarray(y) * scale
+    for ax, grp, tag in zip(axes, groups, "ab", strict=True):
+        for i in grp:
+            if i <= y.shape[1]:
+                ax.plot(t, y[:, i - 1], label=f"${{{sym}}}_{{{i}}}$")
+        ax.set_xlabel("t (s)")
+        ax.set_ylabel(ylabel)
+        ax.set_title(f"({tag})")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.suptitle(title)
+    return _save(fig, path)
+
+
+def plot_angles(t, theta, title="Angles", path=None, sym=r"\theta", groups=GROUPS):
+    """Angles in degrees of bodies 1, 3, 5 and 7, 9, 10 (Figs. 4, 7, 10, 13, 16, 20)."""
+    return _two_panels(t, theta, groups, "angle (deg)", sym, title, path, scale=180 / np.pi)
+
+
+def plot_torques(t, Q, title="Control torques", path=None, sym="Q^C", groups=GROUPS):
+    """Torques (N m) at hinges 1, 3, 5 and 7, 9, 10 (Figs. 6, 9, 12, 15, 18, 22)."""
+    return _two_panels(t, Q, groups, "torque (N m)", sym, title, path)
+
+
+def plot_errors(t, theta, theta_final, bodies=(1, 5, 10), title="Errors", path=None):
+    """Errors $e_i = \\theta_i - \\theta_i^{final}$ in degrees with a 20–25 s inset (Figs. 5a, 8a, 11a)."""
+    t = np.asarray(t)
+    e = np.degrees(np.asarray(theta) - np.asarray(theta_final))
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    for i in bodies:
+        ax.plot(t, e[:, i - 1], label=f"$e_{{{i}}}$")
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("error (deg)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    m = t >= 20.0
+    if m.sum() > 2:
+        ins = ax.inset_axes([0.5, 0.45, 0.45, 0.4])
+        for i in bodies:
+            ins.plot(t[m], e[m, i - 1])
+        ins.set_title("20–25 s", fontsize=8)
+        ins.tick_params(labelsize=7)
+    ax.set_title(title)
+    return _save(fig, path)
+
+
+def plot_lyapunov(
+    t, V, alpha=1.0, V_other=None, label_other="nominal", title="Lyapunov function", path=None
+):
+    """$V(t)$ on a log axis beside $V_0e^{-\\alpha t}$ (Figs. 5b, 8b, 11b, 19)."""
+    t, V = np.asarray(t), np.asarray(V)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
+    axes[0].semilogy(t, V, label="V(t)")
+    axes[0].semilogy(t, V[0] * np.exp(-alpha * t), "--", label=r"$V_0e^{-\alpha t}$")
+    if V_other is not None:
+        axes[0].semilogy(t, np.asarray(V_other), ":", label=label_other)
+    axes[0].set_xlabel("t (s)")
+    axes[0].set_ylabel("V")
+    axes[0].legend(fontsize=8)
+    axes[0].grid(alpha=0.3, which="both")
+    rel = np.abs(V / (V[0] * np.exp(-alpha * t)) - 1.0)
+    axes[1].semilogy(t, np.maximum(rel, 1e-17))
+    axes[1].set_xlabel("t (s)")
+    axes[1].set_ylabel(r"$|V/(V_0e^{-\alpha t}) - 1|$")
+    axes[1].set_title("relative deviation from the exponential")
+    axes[1].grid(alpha=0.3, which="both")
+    fig.suptitle(title)
+    return _save(fig, path)
+
+
+def _body_polygons(p: Pendulum, theta: np.ndarray) -> list[np.ndarray]:
+    hinges = np.asarray(hinge_positions(p, theta))
+    polys = []
+    for i in range(p.n):
+        c, s = np.cos(theta[i]), np.sin(theta[i])
+        rot = np.array([[c, -s], [s, c]])
+        polys.append(np.asarray(p.outline[i]) @ rot.T + hinges[i])
+    return polys
+
+
+def _draw(ax, p, theta):
+    hinges = np.asarray(hinge_positions(p, theta))
+    artists = []
+    if p.outline is not None:
+        for poly in _body_polygons(p, theta):
+            artists += ax.fill(poly[:, 0], poly[:, 1], fc="#9ab", ec="#345", lw=0.8, alpha=0.85)
+    artists += ax.plot(hinges[:, 0], hinges[:, 1], "--", color="0.3", lw=0.8)
+    artists += ax.plot(hinges[1:-1, 0], hinges[1:-1, 1], "o", color="C3", ms=3)
+    artists += ax.plot([0], [0], "o", color="k", ms=7)
+    artists += ax.plot(hinges[-1:, 0], hinges[-1:, 1], "D", color="C2", ms=6)
+    return artists
+
+
+def _frame_limits(ax, p):
+    r = float(np.sum(np.asarray(p.l))) + 0.6
+    ax.set_xlim(-r, r)
+    ax.set_ylim(-r, r)
+    ax.set_aspect("equal")
+    ax.grid(alpha=0.2)
+
+
+def plot_configuration(p: Pendulum, theta, title="Configuration", path=None):
+    """The pendulum drawn at `theta` (Fig. 3): L-bodies, pivot (dot), hinges, dashed hinge
+    line and the tip of the last body (diamond)."""
+    fig, ax = plt.subplots(figsize=(5, 5))
+    _draw(ax, p, np.asarray(theta))
+    _frame_limits(ax, p)
+    ax.set_title(title)
+    return _save(fig, path)
+
+
+def plot_singular_manifold(
+    t, norm_A, V, lam, Q_c, a2=1.0, t_steps=None, norm_A_steps=None, V_steps=None,
+    window=(0.5, 0.8), title="The singular manifold A = 0", path=None,
+):  # fmt: skip
+    """$|A|$, the normalised distance $|A|^2/(2a_2V)$ (floor 0), $\\lambda$ and $Q^C$ where the
+    controller grazes $A = 0$ (NOTES.md), over the whole run and zoomed on `window`."""
+    t, norm_A, V, lam, Q_c = (np.asarray(x) for x in (t, norm_A, V, lam, Q_c))
+    fig, axes = plt.subplots(2, 3, figsize=(14, 6.5))
+    src = [(t, norm_A, V)]
+    if t_steps is not None:
+        src.append((np.asarray(t_steps), np.asarray(norm_A_steps), np.asarray(V_steps)))
+    for row, (lo, hi) in enumerate([(t[0], t[-1]), window]):
+        ax = axes[row, 0]
+        for k, (tt, a, v) in enumerate(src):
+            m = (tt >= lo) & (tt <= hi)
+            style = "-" if k == 0 else ".-"
+            lab = "saved" if k == 0 else "solver steps"
+            ax.semilogy(tt[m], np.maximum(a[m], 1e-300), style, ms=2, label=f"|A| ({lab})")
+            ax.semilogy(tt[m], np.maximum(a[m] ** 2 / (2 * a2 * v[m]), 1e-300), style, ms=2,
+                        label=f"|A|²/(2a₂V) ({lab})")  # fmt: skip
+        ax.set_xlabel("t (s)")
+        ax.legend(fontsize=7)
+        ax.grid(alpha=0.3, which="both")
+        m = (t >= lo) & (t <= hi)
+        axes[row, 1].semilogy(t[m], np.abs(lam[m]))
+        axes[row, 1].set_ylabel(r"$|\lambda|$")
+        axes[row, 1].set_xlabel("t (s)")
+        axes[row, 1].grid(alpha=0.3, which="both")
+        for i in (0, 4, 9):
+            if i < Q_c.shape[1]:
+                axes[row, 2].plot(t[m], Q_c[m, i], label=f"$Q^C_{{{i + 1}}}$")
+        axes[row, 2].set_ylabel("torque (N m)")
+        axes[row, 2].set_xlabel("t (s)")
+        axes[row, 2].legend(fontsize=7)
+        axes[row, 2].grid(alpha=0.3)
+    axes[0, 0].set_title("whole run")
+    axes[1, 0].set_title(f"zoom {window[0]}–{window[1]} s")
+    fig.suptitle(title)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_tracking(
+    t, e, edot, bound_e, bound_edot, bodies=(1, 5, 10), title="Tracking errors", path=None
+):
+    """$e_{a,i}$ and $\\dot e_{a,i}$ of bodies 1, 5, 10 against the Eq. (45) bounds (Figs. 14, 17, 21)."""
+    t, e, edot = np.asarray(t), np.asarray(e), np.asarray(edot)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
+    for ax, y, bnd, name in (
+        (axes[0], e, bound_e, "e_{a,%d}"),
+        (axes[1], edot, bound_edot, r"\dot e_{a,%d}"),
+    ):
+        for i in bodies:
+            ax.plot(t, y[:, i - 1], label=f"${name % i}$")
+        ax.axhline(bnd, color="r", ls="--", lw=0.8, label="Eq. (45) bound")
+        ax.axhline(-bnd, color="r", ls="--", lw=0.8)
+        ax.set_yscale("symlog", linthresh=max(float(np.abs(y).max()), 1e-300) / 10)
+        ax.set_xlabel("t (s)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    axes[0].set_title("(a) position error (rad)")
+    axes[1].set_title("(b) velocity error (rad/s)")
+    fig.suptitle(title)
+    return _save(fig, path)
+
+
+def animate(p: Pendulum, t, theta, path, fps: int = 10, speed: float = 1.0, title: str = ""):
+    """An animated GIF of the motion (drawn L-bodies, time stamp), `fps` frames per second of
+    video at `speed` × real time."""
+    t, theta = np.asarray(t), np.asarray(theta)
+    n_frames = max(2, int((t[-1] - t[0]) / speed * fps) + 1)
+    times = np.linspace(t[0], t[-1], n_frames)
+    idx = np.clip(np.searchsorted(t, times), 0, len(t) - 1)
+    fig, ax = plt.subplots(figsize=(4.5, 4.5))
+    _frame_limits(ax, p)
+    stamp = ax.text(0.02, 0.95, "", transform=ax.transAxes)
+    ax.set_title(title)
+    drawn: list = []
+
+    def update(k):
+        for a in drawn:
+            a.remove()
+        drawn.clear()
+        drawn.extend(_draw(ax, p, theta[idx[k]]))
+        stamp.set_text(f"t = {t[idx[k]]:5.2f} s")
+        return [*drawn, stamp]
+
+    anim = FuncAnimation(fig, update, frames=n_frames, blit=False)
+    anim.save(path, writer=PillowWriter(fps=fps))
+    plt.close(fig)
+    return path
