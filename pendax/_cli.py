@@ -80,7 +80,7 @@ def _run_nominal(px, case, args, out: Path):
     )  # fmt: skip
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     if not args.no_figures:
-        from . import _plots as pl
+        from . import plots as pl
 
         tag = f"Case ({case.name})"
         pl.plot_angles(res.t, res.theta, f"{tag}: angles", out / "angles.png")
@@ -155,7 +155,7 @@ def _run_uncertain(px, case, args, out: Path):
     )  # fmt: skip
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     if not args.no_figures:
-        from . import _plots as pl
+        from . import plots as pl
 
         tag = f"Case ({case.name}), actual system"
         pl.plot_angles(res.t, res.theta_a, f"{tag}: angles", out / "angles.png", sym=r"\theta_{a}")

@@ -1,4 +1,5 @@
-"""Figures in the layout of the paper (Figs. 3–22), the singular-manifold figure, animations.
+"""Figures in the layout of the paper (Figs. 3–22), the singular-manifold figure, animations:
+`import pendax.plots`.
 
 The only module that imports matplotlib. Every function returns the `Figure` (and saves it
 when given `path`).

@@ -1,0 +1,88 @@
+"""`pendax reproduce` writes every promised file, and its summary agrees with its data."""
+
+import json
+
+import numpy as np
+import pytest
+
+from pendax._cli import main
+
+NOMINAL_FILES = [
+    "angles.png", "errors.png", "lyapunov.png", "torques.png", "final_configuration.png",
+    "singular_manifold.png", "swing_up.gif", "trajectory.npz", "summary.json",
+]  # fmt: skip
+UNCERTAIN_FILES = [
+    "angles.png", "tracking_errors.png", "torques_Qu.png", "lyapunov.png", "trajectory.npz",
+    "summary.json",
+]  # fmt: skip
+SUMMARY_KEYS = [
+    "case", "theta_final", "t1", "rtol", "atol", "solver", "success", "steps_accepted",
+    "steps_rejected", "wall_time_s", "compile_time_s", "max_abs_error_20_25", "final_abs_error",
+    "V0", "V_final", "max_rel_dev_V_from_exponential", "max_constraint_residual", "peak_abs_Qc",
+    "min_norm_A", "t_min_norm_A",
+]  # fmt: skip
+UNCERTAIN_KEYS = [
+    "max_abs_e", "max_abs_edot", "bound_e", "bound_edot", "within_bounds", "max_norm_s", "beta",
+    "beta_required", "peak_abs_Qu", "peak_abs_Qc", "success", "steps_accepted", "wall_time_s",
+    "compile_time_s",
+]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def outdir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("results")
+    rc = main(["reproduce", "--t1", "1.5", "--uncertain", "--out", str(out), "--gif-fps", "2"])
+    assert rc == 0
+    return out
+
+
+def test_nominal_files_and_summary(outdir):
+    d = outdir / "case_i"
+    for f in NOMINAL_FILES:
+        assert (d / f).is_file() and (d / f).stat().st_size > 0, f
+    s = json.loads((d / "summary.json").read_text())
+    assert all(k in s for k in SUMMARY_KEYS)
+    z = np.load(d / "trajectory.npz")
+    for k in ("t", "theta", "thetadot", "Qc", "V"):
+        assert k in z
+    t = z["t"]
+    np.testing.assert_allclose(np.diff(t)[:-1], 0.01, rtol=1e-9)
+    assert s["success"] and s["t1"] == pytest.approx(t[-1])
+    assert s["V0"] == pytest.approx(float(z["V"][0]), rel=1e-14)
+    assert s["V_final"] == pytest.approx(float(z["V"][-1]), rel=1e-14)
+    np.testing.assert_allclose(s["final_abs_error"], np.abs(z["theta"][-1] - np.pi), rtol=1e-14)
+    np.testing.assert_allclose(s["peak_abs_Qc"], np.abs(z["Qc"]).max(0), rtol=1e-14)
+    dev = np.max(np.abs(z["V"] / (z["V"][0] * np.exp(-t)) - 1))
+    assert s["max_rel_dev_V_from_exponential"] == pytest.approx(dev, rel=1e-12)
+    assert 0.6 <= s["t_min_norm_A_first_2s"] <= 0.7  # the grazing of A = 0 (NOTES.md)
+
+
+def test_uncertain_files_and_summary(outdir):
+    d = outdir / "case_i_uncertain"
+    for f in UNCERTAIN_FILES:
+        assert (d / f).is_file() and (d / f).stat().st_size > 0, f
+    s = json.loads((d / "summary.json").read_text())
+    assert all(k in s for k in UNCERTAIN_KEYS)
+    z = np.load(d / "trajectory.npz")
+    for k in ("t", "theta", "thetadot", "theta_a", "thetadot_a", "Qc", "Qu"):
+        assert k in z
+    e = np.abs(z["theta_a"] - z["theta"])
+    np.testing.assert_allclose(s["max_abs_e"], e.max(0), rtol=1e-12)
+    assert s["within_bounds"] and max(s["max_abs_e"]) <= s["bound_e"]
+    assert s["beta_required"] < s["beta"]
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["reproduce", "--case", "iv"],
+        ["reproduce", "--rtol", "-1"],
+        ["reproduce", "--t1", "0"],
+        ["frobnicate"],
+    ],
+)
+def test_bad_arguments_exit_nonzero(argv, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code != 0
+    assert "error" in capsys.readouterr().err
