@@ -46,12 +46,13 @@ from ._pendulum import PAPER_ACTUAL_DENSITIES as PAPER_ACTUAL_DENSITIES
 from ._pendulum import PAPER_DENSITY as PAPER_DENSITY
 from ._pendulum import Pendulum as Pendulum
 from ._pendulum import paper_pendulum as paper_pendulum
+from ._robust import beta_required as beta_required
+from ._robust import propose_beta as propose_beta
 from ._simulate import CoupledVectorField as CoupledVectorField
 from ._simulate import NominalResult as NominalResult
 from ._simulate import NominalVectorField as NominalVectorField
 from ._simulate import SimulationError as SimulationError
 from ._simulate import UncertainResult as UncertainResult
-from ._simulate import beta_required as beta_required
 from ._simulate import simulate as simulate
 from ._simulate import simulate_uncertain as simulate_uncertain
 from ._solver import AbstractRosenbrock as AbstractRosenbrock

@@ -20,8 +20,9 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from ._control import LyapunovController, SlidingModeController
-from ._dynamics import forward_dynamics, mass_matrix
+from ._dynamics import forward_dynamics
 from ._pendulum import Pendulum
+from ._robust import beta_required
 from ._solver import AbstractRosenbrock, Rodas5P, rosenbrock_stats
 
 __all__ = [
@@ -271,25 +272,6 @@ class UncertainResult(eqx.Module):
     success: bool = eqx.field(static=True)
     message: str = eqx.field(static=True)
     wall_time_s: float = eqx.field(static=True)
-
-
-def beta_required(
-    p: Pendulum,
-    p_actual: Pendulum,
-    k: Float[ArrayLike, ""],
-    Q_c: Float[Array, " n"],
-    theta: Float[Array, " n"],
-    thetadot: Float[Array, " n"],
-    theta_a: Float[Array, " n"],
-    thetadot_a: Float[Array, " n"],
-) -> Float[Array, ""]:
-    r"""The right-hand side of Eq. (53) at one instant: $(\|\delta\ddot q\| + k\|\dot e_a\|)/\lambda_{min}(M_a^{-1})$,
-    $\delta\ddot q = M_a^{-1}(Q_a + Q^C) - M^{-1}(Q + Q^C)$ (Eq. 54), $\lambda_{min}(M_a^{-1}) = 1/\lambda_{max}(M_a)$."""
-    dq = forward_dynamics(p_actual, theta_a, thetadot_a, Q_c) - forward_dynamics(
-        p, theta, thetadot, Q_c
-    )
-    lam_min = 1.0 / jnp.linalg.eigvalsh(mass_matrix(p_actual, theta_a))[-1]
-    return (jnp.linalg.norm(dq) + k * jnp.linalg.norm(thetadot_a - thetadot)) / lam_min
 
 
 @eqx.filter_jit
