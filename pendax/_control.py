@@ -48,6 +48,7 @@ def fundamental_control(
     b: Float[Array, " m"],
     N: Float[Array, "n n"] | None = None,
     mu: Float[ArrayLike, ""] = 0.0,
+    split: tuple[Float[Array, " n"], Float[Array, ""]] | None = None,
 ) -> tuple[Float[Array, " n"], Float[Array, " m"]]:
     r"""The control force of the fundamental equation, Eq. (34), for constraints $A\ddot\theta = b$.
 
@@ -55,7 +56,9 @@ def fundamental_control(
     all forces that satisfy the constraints (Eq. 33). With $W = M^{-1}A^T$ and $Y = N^{-1}W$ this
     is $Q^C = Y K^+ r$, $K = W^TY = GG^T$, $r = b - AM^{-1}Q$: Cholesky solves only, no inverses.
     `N=None` means $N = M^{-1}$, where $Y = A^T$ and Eq. (36) results. `mu` is the Tikhonov guard
-    on $K^+$ (module docstring). `A` may have several rows.
+    on $K^+$ (module docstring). `A` may have several rows. For one constraint, `split = (g, h)`
+    with $b = A\cdot g + h$ (e.g. `QuadraticLyapunov.constraint_split`) forms
+    $r = A\cdot(g - z) + h$ without cancellation.
 
     **Returns:** `(Q_c, lam)`, the force and the multipliers $\lambda = K^+ r$ (so
     $Q^C = Y\lambda$).
@@ -67,7 +70,7 @@ def fundamental_control(
     z, W = sol[:, 0], sol[:, 1:]
     Y = A.T if N is None else spd_solve(N, W)
     K = W.T @ Y
-    r = b - A @ z
+    r = b - A @ z if split is None else A @ (split[0] - z) + split[1]
     mu2 = jnp.asarray(mu, dtype=jnp.float64) ** 2
     if A.shape[0] == 1:
         k = K[0, 0]
@@ -156,7 +159,12 @@ class LyapunovController(eqx.Module):
         v = self.V(theta, thetadot)
         A, b = lyapunov_constraint(self.V, theta, thetadot)
         N = self._weight(theta)
-        Q_c, lam = fundamental_control(M, Q, A, b, N, self.delta * v)
+        split = (
+            self.V.constraint_split(theta, thetadot)
+            if hasattr(self.V, "constraint_split")
+            else None
+        )
+        Q_c, lam = fundamental_control(M, Q, A, b, N, self.delta * v, split)
         if N is not None:
             Q_c = eqx.error_if(
                 Q_c, ~jnp.all(jnp.isfinite(Q_c)), "N(theta) is not SPD (Q_c is not finite)."

@@ -104,6 +104,21 @@ class QuadraticLyapunov(AbstractLyapunov):
         e = theta - self.theta_f
         return 0.5 * self.a1 * e @ e + 0.5 * self.a2 * thetadot @ thetadot + self.a12 * thetadot @ e
 
+    def constraint_split(self, theta, thetadot) -> tuple[Float[Array, " n"], Float[Array, ""]]:
+        r"""$(g, h)$ with $b = A\cdot g + h$ exactly (Eq. 32):
+        $g = -[(a_1a_2 - 2a_{12}^2)e + 2a_{12}A]/a_2^2$ and $h = (2a_{12}/a_2 - \alpha)V$, which
+        is 0 for the default $\alpha$ — the consistency of Sect. 3.2: $b = 0$ wherever $A = 0$.
+
+        The controller forms $b - AM^{-1}Q = A\cdot(g - M^{-1}Q) + h$ from it, free of the
+        cancellation in $b$ that leaves round-off noise of relative size $\epsilon/|A|$ near
+        the singular manifold $A = 0$.
+        """
+        e = theta - self.theta_f
+        A = self.a2 * thetadot + self.a12 * e
+        g = -((self.a1 * self.a2 - 2 * self.a12**2) * e + 2 * self.a12 * A) / self.a2**2
+        h = (2 * self.a12 / self.a2 - self.alpha) * self(theta, thetadot)
+        return g, h
+
     @property
     def c(self) -> Float[Array, ""]:
         """$c = a_1a_2 - a_{12}^2 > 0$."""
