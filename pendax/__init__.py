@@ -59,3 +59,11 @@ from ._solver import AbstractRosenbrock as AbstractRosenbrock
 from ._solver import Rodas4 as Rodas4
 from ._solver import Rodas5P as Rodas5P
 from ._solver import rosenbrock_stats as rosenbrock_stats
+from ._sweeps import Normal as Normal
+from ._sweeps import SweepResult as SweepResult
+from ._sweeps import UncertaintyModel as UncertaintyModel
+from ._sweeps import Uniform as Uniform
+from ._sweeps import paper_uncertainty as paper_uncertainty
+from ._sweeps import solve_nominal_dense as solve_nominal_dense
+from ._sweeps import sweep as sweep
+from ._sweeps import sweep_pendulums as sweep_pendulums

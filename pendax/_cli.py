@@ -201,6 +201,41 @@ def _reproduce(args) -> int:
     return 0
 
 
+def _sweep(args) -> int:
+    import pendax as px
+
+    if args.samples <= 0:
+        raise ValueError(f"--samples must be positive, got {args.samples}")
+    case = px.paper_case(args.case)
+    model = px.paper_uncertainty(case.p.n, args.halfwidth)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    print(f"[pendax] sweep: {args.samples} samples, case ({args.case}), density 7850 ± {args.halfwidth}"
+          f" kg/m^3, seed {args.seed}, chunk {args.chunk}", flush=True)  # fmt: skip
+    res = px.sweep(
+        case.p, case.controller, case.smc, case.theta0, model, args.samples, args.seed,
+        t1=args.t1, chunk_size=args.chunk, progress=not args.no_progress,
+    )  # fmt: skip
+    summary = {"case": args.case, "seed": args.seed, "t1": args.t1,
+               "density_halfwidth": args.halfwidth, **res.summary()}  # fmt: skip
+    np.savez(out / "sweep.npz", **{f"param_{k}": v for k, v in res.params.items()},
+             **{k: v for k, v in res.stats.items()})  # fmt: skip
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    if not args.no_figures:
+        from . import plots as pl
+
+        pl.plot_sweep(res, f"Case ({args.case})", out / "histograms.png")
+        w = summary["worst_sample"]["index"]
+        pa = case.p.with_densities(res.params["density"][w], px.PAPER_DENSITY)
+        u = px.simulate_uncertain(case.p, pa, case.controller, case.smc, case.theta0, t1=args.t1)
+        pl.plot_tracking(u.t, u.e, u.edot, res.bound_e, res.bound_edot,
+                         title=f"worst sample #{w}: tracking errors", path=out / "worst_sample_tracking.png")  # fmt: skip
+    print(f"[pendax] {summary['succeeded']}/{summary['samples']} succeeded, within bounds "
+          f"{summary['within_bounds_fraction']:.1%}, beta required max {summary['beta_required_max']:.1f}, "
+          f"{summary['samples_per_second']:.2f} samples/s on {summary['devices']} device(s); results in {out.resolve()}")  # fmt: skip
+    return 0
+
+
 def _info(args) -> int:
     import jax
     import jax.numpy as jnp
@@ -257,6 +292,19 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--gif-fps", type=int, default=8)
     r.add_argument("--progress", action="store_true", help="diffrax progress bar")
     r.set_defaults(func=_reproduce)
+    w = sub.add_parser(
+        "sweep", help="Monte-Carlo sweep over uncertain densities (Sect. 4.2 at scale)"
+    )
+    w.add_argument("--samples", type=int, default=1000)
+    w.add_argument("--seed", type=int, default=0)
+    w.add_argument("--case", choices=["i", "ii", "iii"], default="i")
+    w.add_argument("--out", default="results/sweep")
+    w.add_argument("--t1", type=_positive, default=25.0)
+    w.add_argument("--halfwidth", type=_positive, default=150.0, help="density ± (kg/m^3)")
+    w.add_argument("--chunk", type=int, default=16, help="samples per device per chunk")
+    w.add_argument("--no-figures", action="store_true")
+    w.add_argument("--no-progress", action="store_true")
+    w.set_defaults(func=_sweep)
     i = sub.add_parser("info", help="print the paper system's parameters, M and F at rest")
     i.set_defaults(func=_info)
     return ap

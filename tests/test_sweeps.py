@@ -1,0 +1,183 @@
+"""Monte-Carlo sweeps: batching, determinism, device/process invariance, failures, chunking."""
+
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import pendax as px
+
+HERE = Path(__file__).parent
+KEYS = (
+    "max_abs_e",
+    "max_abs_edot",
+    "max_norm_s",
+    "peak_abs_Qu",
+    "beta_required",
+    "final_error",
+    "steps",
+)
+
+
+@pytest.fixture(scope="module")
+def small():
+    case = px.paper_case("i", n=3)
+    return case, px.paper_uncertainty(3)
+
+
+def _run(case, model, samples, **kw):
+    kw.setdefault("t1", 0.5)
+    return px.sweep(
+        case.p, case.controller, case.smc, case.theta0, model, samples, seed=kw.pop("seed", 3), **kw
+    )
+
+
+def _take(batch, i):
+    import jax
+
+    return jax.tree_util.tree_map(lambda x: x[i : i + 1], batch)
+
+
+def test_batch_equals_single_samples(small):
+    case, model = small
+    vals, actuals = model.sample(px_key(3), case.p, 5)
+    batch = px.sweep_pendulums(
+        case.p, case.controller, case.smc, case.theta0, actuals, t1=0.5, chunk_size=5
+    )
+    for i in range(5):
+        one = px.sweep_pendulums(case.p, case.controller, case.smc, case.theta0, _take(actuals, i), t1=0.5,
+                                 chunk_size=5)  # fmt: skip
+        for k in KEYS:
+            np.testing.assert_array_equal(one.stats[k][0], batch.stats[k][i], err_msg=k)
+    # a truly unbatched run (one lane) agrees to far below the error-state tolerance (atol 1e-14)
+    lone = px.sweep_pendulums(case.p, case.controller, case.smc, case.theta0, _take(actuals, 2), t1=0.5,
+                              chunk_size=1)  # fmt: skip
+    for k in ("max_abs_e", "max_abs_edot", "max_norm_s"):
+        assert abs(lone.stats[k][0] - batch.stats[k][2]) <= 1e-16, k
+    for k in ("beta_required", "final_error"):
+        np.testing.assert_allclose(lone.stats[k][0], batch.stats[k][2], rtol=1e-8, err_msg=k)
+
+
+def test_sweep_agrees_with_coupled_simulation(small):
+    case, model = small
+    r = _run(case, model, 2, chunk_size=2, t1=1.0)
+    pa = case.p.with_densities(r.params["density"][1], px.PAPER_DENSITY)
+    u = px.simulate_uncertain(case.p, pa, case.controller, case.smc, case.theta0, t1=1.0)
+    assert r.stats["max_abs_e"][1] == pytest.approx(float(jnp.abs(u.e).max()), rel=2e-2)
+    assert r.stats["beta_required"][1] == pytest.approx(float(u.beta_required.max()), rel=2e-2)
+    assert r.stats["within_bounds"].all() and r.stats["success"].all()
+
+
+def test_same_seed_same_results_and_chunking(small):
+    case, model = small
+    a = _run(case, model, 7, chunk_size=3)  # 7 is not a multiple of 3
+    b = _run(case, model, 7, chunk_size=3)
+    for k in KEYS:
+        np.testing.assert_array_equal(a.stats[k], b.stats[k])
+    c = _run(case, model, 9, chunk_size=3)  # more samples: the first 7 are the same draws
+    np.testing.assert_array_equal(a.params["density"], c.params["density"][:7])
+    for k in KEYS:
+        np.testing.assert_array_equal(a.stats[k], c.stats[k][:7])
+    assert len(a.stats["success"]) == 7
+    d = _run(case, model, 7, chunk_size=3, seed=4)
+    assert not np.allclose(a.params["density"], d.params["density"])
+    s = a.summary()
+    assert s["samples"] == 7 and s["succeeded"] == 7 and s["within_bounds_fraction"] == 1.0
+
+
+def test_failed_sample_reported_with_parameters(small):
+    case, model = small
+    r = _run(case, model, 3, chunk_size=3, max_steps=5)
+    assert not r.stats["success"].any()
+    s = r.summary()
+    assert s["failed"] == 3 and len(s["failed_samples"]) == 3
+    np.testing.assert_allclose(s["failed_samples"][1]["density"], r.params["density"][1])
+
+
+def _worker(out, *extra, env=None):
+    return subprocess.run(
+        [sys.executable, str(HERE / "sweep_worker.py"), str(out), *map(str, extra)],
+        env={**os.environ, **(env or {})}, capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_results_do_not_depend_on_devices_or_processes(tmp_path):
+    one = tmp_path / "one.npz"
+    two_dev = tmp_path / "two_dev.npz"
+    two_proc = tmp_path / "two_proc.npz"
+    r = _worker(one, env={"XLA_FLAGS": ""})
+    assert r.returncode == 0, r.stderr[-2000:]
+    r = _worker(two_dev, env={"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
+    assert r.returncode == 0, r.stderr[-2000:]
+    port = _free_port()
+    procs = [
+        subprocess.Popen(
+            [sys.executable, str(HERE / "sweep_worker.py"), str(two_proc), str(i), "2", str(port)],
+            env={**os.environ, "XLA_FLAGS": ""},
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )  # fmt: skip
+        for i in range(2)
+    ]
+    for pr in procs:
+        _, err = pr.communicate(timeout=600)
+        assert pr.returncode == 0, err[-2000:]
+    a, b, c = (np.load(f) for f in (one, two_dev, two_proc))
+    assert int(a["devices"]) == 1 and int(b["devices"]) == 2 and int(c["processes"]) == 2
+    for k in (*KEYS, "success", "p_density"):
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+        np.testing.assert_array_equal(a[k], c[k], err_msg=k)
+
+
+def test_bad_input(small):
+    case, model = small
+    with pytest.raises(ValueError, match="samples"):
+        _run(case, model, 0)
+    with pytest.raises(ValueError, match="chunk_size"):
+        _run(case, model, 2, chunk_size=0)
+    with pytest.raises(ValueError, match="low < high"):
+        px.Uniform(8000.0, 7000.0)
+    with pytest.raises(ValueError, match="std"):
+        px.Normal(7850.0, -1.0)
+    with pytest.raises(ValueError, match="low < mean < high"):
+        px.Normal(7850.0, 10.0, low=7900.0, high=8000.0)
+    with pytest.raises(ValueError, match="unknown parameter"):
+        px.UncertaintyModel({"mass": px.Uniform(1.0, 2.0)})
+    with pytest.raises(ValueError, match="positive"):
+        px.UncertaintyModel({"l": px.Uniform(-1.0, 2.0)})
+
+
+def test_other_parameters_and_normal(small):
+    case, _ = small
+    model = px.UncertaintyModel({
+        "l": px.Normal(case.p.l, 0.01 * case.p.l, 0.9 * case.p.l, 1.1 * case.p.l),
+        "density": px.Uniform(7700.0, 8000.0),
+    })  # fmt: skip
+    vals, batch = model.sample(px_key(0), case.p, 50)
+    assert vals["l"].shape == (50, 3)
+    assert np.all(vals["l"] >= 0.9 * np.asarray(case.p.l)) and np.all(
+        vals["l"] <= 1.1 * np.asarray(case.p.l)
+    )
+    np.testing.assert_allclose(batch.l, vals["l"])
+    np.testing.assert_allclose(batch.m, np.asarray(case.p.m) * vals["density"] / 7850.0, rtol=1e-14)
+    # sample i depends only on (key, i)
+    vals10, _ = model.sample(px_key(0), case.p, 10)
+    np.testing.assert_array_equal(vals10["l"], vals["l"][:10])
+
+
+def px_key(i):
+    import jax
+
+    return jax.random.PRNGKey(i)
