@@ -2,12 +2,20 @@
 
 Importing pendax enables JAX's 64-bit mode (`jax_enable_x64`): every array pendax makes is
 float64. The paper's tolerances (rtol 1e-7, atol 1e-10) and the sliding-mode gain
-beta/eps = 1e9 are beyond float32.
+beta/eps = 1e9 are beyond float32. It also turns off JAX's asynchronous CPU dispatch (below).
 """
+
+import os
 
 import jax
 
 jax.config.update("jax_enable_x64", True)
+# JAX's asynchronous CPU dispatch can leave a process waiting forever on a result that is never
+# signalled (jax-ml/jax#25861; seen here in about 1 in 3 processes running several long stiff
+# solves, every thread idle). pendax waits for its results anyway, so it turns it off;
+# PENDAX_CPU_ASYNC_DISPATCH=1 keeps JAX's default.
+if os.environ.get("PENDAX_CPU_ASYNC_DISPATCH", "0") != "1":
+    jax.config.update("jax_cpu_enable_async_dispatch", False)
 
 from ._bodies import Body as Body
 from ._bodies import l_body as l_body

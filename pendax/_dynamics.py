@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import jax.scipy.linalg as jsl
 from jaxtyping import Array, ArrayLike, Float
 
+from . import _linalg
 from ._pendulum import Pendulum
 
 __all__ = [
@@ -146,17 +146,18 @@ def spd_solve(a: Float[Array, "n n"], rhs: Float[Array, "n ..."]) -> Float[Array
 
     Its JVP, $\dot x = a^{-1}(\dot{\mathrm{rhs}} - \dot a x)$, reuses the one factorisation:
     differentiating through `cholesky` itself costs ~50× more under `jacfwd` (NOTES.md).
+    The factorisation avoids LAPACK (see `pendax._linalg`: batched LAPACK can hang on CPU).
     """
-    return jsl.cho_solve(jsl.cho_factor(a, lower=True), rhs)
+    return _linalg.cho_solve(_linalg.cholesky(a), rhs)
 
 
 @spd_solve.defjvp
 def _spd_solve_jvp(primals, tangents):
     a, rhs = primals
     da, drhs = tangents
-    factor = jsl.cho_factor(a, lower=True)
-    x = jsl.cho_solve(factor, rhs)
-    return x, jsl.cho_solve(factor, drhs - da @ x)
+    factor = _linalg.cholesky(a)
+    x = _linalg.cho_solve(factor, rhs)
+    return x, _linalg.cho_solve(factor, drhs - da @ x)
 
 
 @jax.jit

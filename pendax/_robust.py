@@ -9,6 +9,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from ._dynamics import forward_dynamics, mass_matrix
+from ._linalg import max_eigenvalue_spd
 from ._pendulum import Pendulum
 
 __all__ = ["beta_required", "propose_beta"]
@@ -32,17 +33,18 @@ def beta_required(
     dq = forward_dynamics(p_actual, theta_a, thetadot_a, Q_c) - forward_dynamics(
         p, theta, thetadot, Q_c
     )
-    lam_min = 1.0 / jnp.linalg.eigvalsh(mass_matrix(p_actual, theta_a))[-1]
+    lam_min = 1.0 / max_eigenvalue_spd(mass_matrix(p_actual, theta_a))
     return (jnp.linalg.norm(dq) + k * jnp.linalg.norm(thetadot_a - thetadot)) / lam_min
 
 
 @eqx.filter_jit
 def _worst_over(p, actuals, k, Q_c, theta, thetadot):
+    # lax.map, not vmap: see pendax._simulate._diagnose (batched LAPACK can hang on CPU)
     def per_actual(pa):
-        f = lambda q, th, thd: beta_required(p, pa, k, q, th, thd, th, thd)
-        return jnp.max(jax.vmap(f)(Q_c, theta, thetadot))
+        f = lambda a: beta_required(p, pa, k, a[0], a[1], a[2], a[1], a[2])
+        return jnp.max(jax.lax.map(f, (Q_c, theta, thetadot)))
 
-    return jax.vmap(per_actual)(actuals)
+    return jax.lax.map(per_actual, actuals)
 
 
 def propose_beta(

@@ -176,7 +176,10 @@ class NominalResult(eqx.Module):
 
 
 def _diagnose(controller, p, theta, thetadot):
-    return jax.vmap(lambda th, thd: controller.diagnostics(p, th, thd))(theta, thetadot)
+    # lax.map, not vmap: batched LAPACK kernels (Cholesky, eigh) running side by side can starve
+    # XLA's CPU thread pool and hang the process (jaxlib's ParallelBatchMap waits on the pool it
+    # runs on; seen here on 2 cores). One matrix at a time runs inline.
+    return jax.lax.map(lambda a: controller.diagnostics(p, *a), (theta, thetadot))
 
 
 _diagnose_jit = eqx.filter_jit(_diagnose)
@@ -287,7 +290,7 @@ def _uncertain_diagnostics(p, p_actual, controller, smc, ys):
         br = beta_required(p, p_actual, k, d.Q_c, th, thd, tha, thda)
         return e, edot, s, d.Q_c, qu, d.V, controller.V(tha, thda), br
 
-    return jax.vmap(one)(theta, thetadot, theta_a, thetadot_a)
+    return jax.lax.map(lambda a: one(*a), (theta, thetadot, theta_a, thetadot_a))  # see _diagnose
 
 
 def simulate_uncertain(

@@ -22,9 +22,10 @@ import diffrax
 import jax
 import jax.flatten_util as jfu
 import jax.numpy as jnp
-import jax.scipy.linalg as jsl
 import jax.tree_util as jtu
 import numpy as np
+
+from .. import _linalg
 
 if TYPE_CHECKING:
     from typing import ClassVar as AbstractClassVar
@@ -272,7 +273,10 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
         jac_aug, g0 = jax.jacfwd(g_aug, has_aux=True)(z0)
         g_t = jac_aug[:, 0]
         g_y = jac_aug[:, 1:]
-        lu_piv = jsl.lu_factor(jnp.eye(n, dtype=dtype) / tab.gamma - g_y)
+        lu_piv = _linalg.lu_factor(jnp.eye(n, dtype=dtype) / tab.gamma - g_y)
+        # One LU per step; its inverse (n solves at once) turns each stage solve into a matvec,
+        # far cheaper than 2n sequential substitution steps per stage.
+        w_inv = _linalg.lu_solve(lu_piv, jnp.eye(n, dtype=dtype))
 
         ks = []
         for i in range(s):
@@ -290,7 +294,7 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
             for j in range(i):
                 if tab.C[i, j] != 0:
                     rhs = rhs + tab.C[i, j] * ks[j]
-            ks.append(jsl.lu_solve(lu_piv, rhs))
+            ks.append(w_inv @ rhs)
         K = jnp.stack(ks)  # (s, n)
 
         y1_flat = y0_flat + jnp.asarray(tab.b, dtype) @ K
