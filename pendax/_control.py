@@ -9,8 +9,8 @@ $K = G G^T$ (a scalar $d = AM^{-1}A^T$ for one constraint) à la Tikhonov,
 $$\lambda = (K^2 + \mu^2 I)^{-1} K (b - AM^{-1}Q), \qquad \mu = \delta\,V,$$
 
 which equals $K^+(b - AM^{-1}Q)$ unless $K \lesssim \delta V$. The guard scales with $V$, so it
-leaves the final convergence ($K \propto V$ as $V \to 0$) untouched; `delta = 1e-12` by
-default (NOTES.md: $10^{-16}$ stalls the solvers, $\ge 10^{-8}$ visibly changes the run).
+leaves the final convergence ($K \propto V$ as $V \to 0$) untouched; `delta = 1e-15` by
+default (measured in `benchmarks/bench_singular.py`; NOTES.md: $\ge 10^{-8}$ visibly changes the run).
 Values and gradients are finite everywhere, $A = 0$ and $V = 0$ included.
 """
 
@@ -134,7 +134,8 @@ class LyapunovController(eqx.Module):
             if n is not None:
                 if n.ndim != 2 or n.shape[0] != n.shape[1]:
                     raise ValueError(f"N: expected a square matrix, got shape {n.shape}.")
-                if not (np.all(np.isfinite(n)) and np.allclose(n, n.T, rtol=1e-12, atol=0)):
+                scale = np.max(np.abs(n)) if n.size else 0.0
+                if not (np.all(np.isfinite(n)) and np.max(np.abs(n - n.T)) <= 1e-12 * scale):
                     raise ValueError(
                         "N: must be symmetric positive definite (it is not symmetric)."
                     )
@@ -146,7 +147,8 @@ class LyapunovController(eqx.Module):
     def _weight(self, theta):
         if self.N is None:
             return None
-        return self.N(theta) if callable(self.N) else jnp.asarray(self.N, dtype=jnp.float64)
+        N = self.N(theta) if callable(self.N) else jnp.asarray(self.N, dtype=jnp.float64)
+        return 0.5 * (N + N.T)
 
     def diagnostics(
         self, p: Pendulum, theta: Float[ArrayLike, " n"], thetadot: Float[ArrayLike, " n"]

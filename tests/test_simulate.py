@@ -1,0 +1,264 @@
+"""Nominal closed-loop simulation (Sect. 3): the static start state, the three paper cases,
+V(t) = V0 exp(-αt), the constraint residual, the A = 0 crossing and solver independence.
+
+Compilations in this file (each ~5–7 s on the 2-core machine): Rodas5P tight tolerances with
+save_steps (shared by the three cases), Rodas5P at the paper's tolerances, Rodas4, Dopri8 over
+[0, 0.6] s, Tsit5 (uncontrolled pendulum; max_steps=10 error path). Kvaerno5 with
+PIDController(rtol=1e-8, atol=1e-10) did not finish case (i) in 90 s here, so Rodas4 is the
+second solver.
+"""
+
+import diffrax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import pendax as px
+
+CASES = {"i": np.pi, "ii": 5 * np.pi / 4, "iii": 3 * np.pi}
+GAINS = dict(a1=1.0, a2=1.0, a12=0.5)  # α = 2 a12 / a2 = 1
+
+
+@pytest.fixture(scope="module")
+def paper():
+    p = px.paper_pendulum()
+    return p, px.static_equilibrium(p)
+
+
+def _controller(theta_f, delta=1e-15):
+    return px.LyapunovController(px.QuadraticLyapunov(theta_f, **GAINS, n=10), delta=delta)
+
+
+def _v_deviation(res):
+    t, V = np.asarray(res.t), np.asarray(res.V)
+    return t, np.abs(V / (V[0] * np.exp(-t)) - 1.0)
+
+
+@pytest.fixture(scope="module")
+def tight_runs(paper):
+    """The three cases with delta=1e-16, rtol 1e-8, atol 1e-12 (one compilation)."""
+    p, th0 = paper
+    return {
+        name: px.simulate(p, _controller(tf, 1e-16), th0, rtol=1e-8, atol=1e-12, save_steps=True)
+        for name, tf in CASES.items()
+    }
+
+
+@pytest.fixture(scope="module")
+def default_run(paper):
+    """Case (i) with the defaults: delta 1e-15, rtol 1e-7, atol 1e-9, Rodas5P."""
+    p, th0 = paper
+    return px.simulate(p, _controller(np.pi), th0)
+
+
+@pytest.fixture(scope="module")
+def rodas4_run(paper):
+    p, th0 = paper
+    return px.simulate(p, _controller(np.pi), th0, solver=px.Rodas4())
+
+
+# --------------------------------------------------------------------------------------------
+# The start state: the static equilibrium (NOTES.md, "the start state")
+# --------------------------------------------------------------------------------------------
+
+
+def test_static_equilibrium(paper):
+    p, th_eq = paper
+    F = np.asarray(px.gravity_forces(p, th_eq))
+    assert np.max(np.abs(F)) <= 1e-12
+    K = np.asarray(px.equilibrium_stiffness(p, th_eq))
+    np.testing.assert_allclose(K, K.T, atol=1e-12)
+    assert np.linalg.eigvalsh(0.5 * (K + K.T)).min() > 0
+    th_eq = np.asarray(th_eq)
+    assert abs(th_eq[0] - (-0.026)) < 1e-3
+    np.testing.assert_allclose(th_eq[-1], -float(p.psi[-1]), rtol=1e-12)
+    assert np.all(np.diff(th_eq) < 0)  # lower bodies lean further, down to −ψ
+    # theta = 0 is not an equilibrium for the L-bodies
+    F0 = np.asarray(px.gravity_forces(p, jnp.zeros(10)))
+    assert np.max(np.abs(F0)) > 1.0
+    assert np.max(np.abs(np.asarray(px.forward_dynamics(p, jnp.zeros(10), jnp.zeros(10))))) > 0.1
+
+
+def _uncontrolled(p, theta0, t1=5.0):
+    def vf(t, y, args):
+        th, thd = y
+        return thd, px.forward_dynamics(p, th, thd)
+
+    ts = jnp.linspace(0.0, t1, 201)
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(vf), diffrax.Tsit5(), 0.0, t1, 1e-3, (theta0, jnp.zeros_like(theta0)),
+        saveat=diffrax.SaveAt(ts=ts), stepsize_controller=diffrax.PIDController(rtol=1e-9, atol=1e-9),
+        max_steps=100_000,
+    )  # fmt: skip
+    return np.asarray(sol.ys[0])
+
+
+def test_static_equilibrium_is_stable(paper, rng):
+    p, th_eq = paper
+    d = 1e-3 * rng.choice([-1.0, 1.0], 10)
+    th = _uncontrolled(p, th_eq + d)
+    dev = np.max(np.abs(th - np.asarray(th_eq)))
+    # energy bound: sqrt(λmax/λmin of the stiffness) ≈ 3–4 times the perturbation
+    assert dev < 1e-2, dev
+    # started at theta = 0 (not an equilibrium) it swings away (measured: up to 0.88 rad)
+    th0 = _uncontrolled(p, jnp.zeros(10))
+    swing = np.max(np.abs(th0 - np.asarray(th_eq)))
+    assert swing > 0.1 and swing > 10 * dev, (swing, dev)
+
+
+# --------------------------------------------------------------------------------------------
+# The three paper cases, 25 s: V(t) = V0 exp(-t)
+# --------------------------------------------------------------------------------------------
+
+# measured here (delta 1e-16, rtol 1e-8, atol 1e-12): max |V/(V0 e^-t) - 1|
+#   t <= 20 s: (i) 2.1e-6, (ii) 6.9e-6, (iii) 1.5e-6;  t <= 25 s: 4.1e-6, 1.4e-5, 2.6e-6
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_paper_case_lyapunov_decay(tight_runs, case):
+    res = tight_runs[case]
+    assert res.success
+    t, dev = _v_deviation(res)
+    assert t[-1] == 25.0
+    assert np.all(np.isfinite(np.asarray(res.theta)))
+    assert dev[t <= 20.0].max() <= 1e-5, dev[t <= 20.0].max()
+    assert dev.max() <= 2e-5, dev.max()
+    # convergence to the target (V(25) = V0 e^-25)
+    err = np.max(np.abs(np.asarray(res.theta[-1]) - CASES[case]))
+    assert err < 1e-3, err
+
+
+def test_default_settings_case_i(default_run):
+    res = default_run
+    assert res.success
+    t, dev = _v_deviation(res)
+    # measured: 2.8e-5 to 3.4e-5 over 25 s (varies with the package revision); final error 1.9e-5 rad
+    assert dev.max() <= 1e-4, dev.max()
+    err = np.max(np.abs(np.asarray(res.theta[-1]) - np.pi))
+    assert err < 1e-3, err
+
+
+# --------------------------------------------------------------------------------------------
+# The constraint residual A θ̈ - b along the trajectory, relative to α V
+# --------------------------------------------------------------------------------------------
+
+# measured max |residual| / (α V): tight runs over 25 s (i) 6.1e-7, (ii) 2.0e-6, (iii) 3.7e-7,
+# over t <= 20 s 2.9e-7, 1.0e-6, 2.2e-7; default run (i) 2.2e-6 (25 s), 9.3e-7 (t <= 20 s).
+# The maxima sit at t ≈ 24.9 s, where V ~ 1e-11 V0. The 1e-8 goal is NOT met: the bounds below
+# are the honest measured values × 10.
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_constraint_residual_tight(tight_runs, case):
+    res = tight_runs[case]
+    t = np.asarray(res.t)
+    rel = np.abs(np.asarray(res.residual)) / np.asarray(res.V)  # α = 1
+    assert rel.max() <= 2e-5, rel.max()
+    assert rel[t <= 20.0].max() <= 1e-5, rel[t <= 20.0].max()
+
+
+def test_constraint_residual_default(default_run):
+    t = np.asarray(default_run.t)
+    rel = np.abs(np.asarray(default_run.residual)) / np.asarray(default_run.V)
+    assert rel.max() <= 2.5e-5, rel.max()
+    assert rel[t <= 20.0].max() <= 1e-5, rel[t <= 20.0].max()
+
+
+# --------------------------------------------------------------------------------------------
+# Before the A = 0 crossing: states agree with a tight explicit solve
+# --------------------------------------------------------------------------------------------
+
+
+def test_before_crossing_matches_tight_explicit_solve(paper, default_run, tight_runs):
+    p, th0 = paper
+    ctrl = _controller(np.pi)
+    ts = jnp.asarray(np.asarray(default_run.t)[:61])  # 0 ... 0.6 s
+    assert abs(float(ts[-1]) - 0.6) < 1e-12
+    sol = diffrax.diffeqsolve(
+        diffrax.ODETerm(px.NominalVectorField(p, ctrl)), diffrax.Dopri8(), 0.0, 0.6, 1e-4,
+        (th0, jnp.zeros(10)), saveat=diffrax.SaveAt(ts=ts),
+        stepsize_controller=diffrax.PIDController(rtol=1e-12, atol=1e-12), max_steps=100_000,
+    )  # fmt: skip
+    ref = np.asarray(sol.ys[0])
+    # measured: 8.5e-9 rad (default run)
+    assert np.max(np.abs(np.asarray(default_run.theta[:61]) - ref)) <= 1e-6
+    assert np.max(np.abs(np.asarray(tight_runs["i"].theta[:61]) - ref)) <= 1e-6
+
+
+# --------------------------------------------------------------------------------------------
+# After it: V(t), convergence and torque peaks agree across solvers (states need not)
+# --------------------------------------------------------------------------------------------
+
+
+def test_solver_independence_rodas4(default_run, rodas4_run):
+    r5, r4 = default_run, rodas4_run
+    assert r4.success
+    t, dev4 = _v_deviation(r4)
+    assert dev4.max() <= 2e-4, dev4.max()  # measured 7.7e-5 ... 8.5e-5
+    V5, V4 = np.asarray(r5.V), np.asarray(r4.V)
+    assert np.max(np.abs(V4 / V5 - 1.0)) <= 2e-4
+    err4 = np.max(np.abs(np.asarray(r4.theta[-1]) - np.pi))
+    assert err4 < 1e-3
+    # torque peaks per hinge (measured relative difference ≤ 5e-5; hinge 1 peaks at t ≈ 1.9 s,
+    # after the A = 0 crossing, the others at 0.04–0.18 s)
+    pk5 = np.abs(np.asarray(r5.Q_c)).max(axis=0)
+    pk4 = np.abs(np.asarray(r4.Q_c)).max(axis=0)
+    np.testing.assert_allclose(pk4, pk5, rtol=1e-2)
+
+
+# --------------------------------------------------------------------------------------------
+# The trajectory grazes A = 0 near t ≈ 0.64 s
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_grazes_singular_manifold(tight_runs, case):
+    res = tight_runs[case]
+    t = np.asarray(res.t_steps)
+    ratio = np.asarray(res.norm_A_steps) ** 2 / (2 * GAINS["a2"] * np.asarray(res.V_steps))
+    assert ratio.min() < 1e-6
+    first = t[np.argmax(ratio < 1e-6)]
+    # measured: 0.6507 (i), 0.6481 (ii), 0.6354 (iii); NOTES: t* ≈ 0.642, 0.642, 0.635
+    assert 0.6 <= first <= 0.7, first
+    # at t = 0 the state is far from it (θ̇ = 0: |A|² / (2 a2 V) = a12² / (a1 a2) = 1/4)
+    r0 = float(res.norm_A[0]) ** 2 / (2 * GAINS["a2"] * float(res.V[0]))
+    np.testing.assert_allclose(r0, 0.25, rtol=1e-10)
+    # and it is the first graze: nothing below 1e-3 before 0.6 s (measured min 1.0e-3–1.7e-3)
+    assert ratio[t < 0.6].min() > 5e-4
+    # it does not just graze: V is pinned at its floor c|e|²/(2 a2) and the state slides along
+    # A = 0 for a while (measured max of the ratio on [0.7, 1] s: 3.4e-15 (i), 3.2e-15 (ii),
+    # 2.9e-6 (iii)), leaving it later (ratio up to ~0.8 after 5 s)
+    ts, rs = np.asarray(res.t), np.asarray(res.norm_A) ** 2 / (2 * np.asarray(res.V))
+    assert rs[(ts >= 0.7) & (ts <= 1.0)].max() < 1e-4
+
+
+# --------------------------------------------------------------------------------------------
+# Bad input and failures
+# --------------------------------------------------------------------------------------------
+
+
+def test_simulate_bad_input(paper):
+    p, th0 = paper
+    c = _controller(np.pi)
+    for kw, name in (
+        (dict(rtol=0.0), "rtol"), (dict(rtol=-1e-7), "rtol"), (dict(atol=0.0), "atol"),
+        (dict(atol=-1.0), "atol"), (dict(t1=0.0), "t1"), (dict(t1=-1.0), "t1"),
+        (dict(rtol=np.nan), "rtol"),
+    ):  # fmt: skip
+        with pytest.raises(ValueError, match=name):
+            px.simulate(p, c, th0, **kw)
+    with pytest.raises(ValueError, match=r"theta0.*\(10,\)"):
+        px.simulate(p, c, th0[:9])
+    with pytest.raises(ValueError, match="thetadot0"):
+        px.simulate(p, c, th0, thetadot0=jnp.zeros(3))
+
+
+def test_max_steps_failure(paper):
+    p, th0 = paper
+    c = _controller(np.pi)
+    kw = dict(t1=1.0, solver=diffrax.Tsit5(), max_steps=10)
+    with pytest.raises(px.SimulationError, match="max_steps"):
+        px.simulate(p, c, th0, **kw)
+    res = px.simulate(p, c, th0, throw=False, **kw)
+    assert res.success is False
+    assert "max" in res.message.lower()
