@@ -12,7 +12,13 @@ import traceback
 
 from . import _harness as H
 
-MODULES = {"nominal": "bench_nominal", "uncertain": "bench_uncertain", "kernel": "bench_kernel"}
+MODULES = {
+    "nominal": "bench_nominal",
+    "uncertain": "bench_uncertain",
+    "kernel": "bench_kernel",
+    "sweep": "bench_sweep",
+    "singular": "bench_singular",
+}
 
 
 def main(argv=None) -> int:

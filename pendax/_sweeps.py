@@ -309,10 +309,16 @@ class SweepResult:
 
 
 @functools.lru_cache(maxsize=16)
-def _chunk_runner(static, devices: tuple):
+def _chunk_runner(static, devices: tuple, batching: str):
     mesh = Mesh(np.array(devices), ("s",))
     one = lambda nom, p, c, smc, th0, thf, pa: _solve_one(static, nom, p, c, smc, th0, thf, pa)
-    batched = jax.vmap(one, in_axes=(None, None, None, None, None, None, 0))
+    if batching == "vmap":
+        batched = jax.vmap(one, in_axes=(None, None, None, None, None, None, 0))
+    else:
+
+        def batched(nom, p, c, smc, th0, thf, pas):
+            return jax.lax.map(lambda pa: one(nom, p, c, smc, th0, thf, pa), pas)
+
     rep, shd = PartitionSpec(), PartitionSpec("s")
     f = jax.shard_map(batched, mesh=mesh, in_specs=(rep, rep, rep, rep, rep, rep, shd), out_specs=shd,
                       check_vma=False)  # fmt: skip
@@ -357,6 +363,7 @@ def sweep_pendulums(
     chunk_size: int = 16,
     max_steps: int = 20_000,
     devices: list | None = None,
+    batching: str = "map",
     progress: bool = False,
     callback: Callable[[int, int, float], None] | None = None,
 ) -> SweepResult:
@@ -395,7 +402,11 @@ def sweep_pendulums(
     n_chunks = int(math.ceil(samples / chunk))
     pid, pcount = jax.process_index(), jax.process_count()
     mine = list(range(pid, n_chunks, pcount))
-    run = _chunk_runner((float(t1), float(rtol), float(atol), int(max_steps)), tuple(devices))
+    if batching not in ("vmap", "map"):
+        raise ValueError(f"batching: must be 'vmap' or 'map', got {batching!r}.")
+    run = _chunk_runner(
+        (float(t1), float(rtol), float(atol), int(max_steps)), tuple(devices), batching
+    )
     results = []
     bar = None
     if progress:
