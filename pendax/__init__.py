@@ -75,3 +75,17 @@ from ._sweeps import paper_uncertainty as paper_uncertainty
 from ._sweeps import solve_nominal_dense as solve_nominal_dense
 from ._sweeps import sweep as sweep
 from ._sweeps import sweep_pendulums as sweep_pendulums
+from ._tuning import GAIN_NAMES as GAIN_NAMES
+from ._tuning import OBJECTIVE_TERMS as OBJECTIVE_TERMS
+from ._tuning import GainMap as GainMap
+from ._tuning import TuningError as TuningError
+from ._tuning import TuningProblem as TuningProblem
+from ._tuning import TuningResult as TuningResult
+from ._tuning import make_objective as make_objective
+from ._tuning import make_problem as make_problem
+from ._tuning import objective_terms as objective_terms
+from ._tuning import run_tuning_report as run_tuning_report
+from ._tuning import sample_actual_pendulums as sample_actual_pendulums
+from ._tuning import trajectory as trajectory
+from ._tuning import tune as tune
+from ._tuning import value_and_grad as value_and_grad

@@ -236,6 +236,22 @@ def _sweep(args) -> int:
     return 0
 
 
+def _tune(args) -> int:
+    import pendax as px
+
+    if args.steps <= 0:
+        raise ValueError(f"--steps must be positive, got {args.steps}")
+    summary = px.run_tuning_report(
+        args.objective, args.steps, args.out, args.t1, case=args.case, optimizer=args.optimizer,
+        lr=args.lr, n=args.n, eval_t1=args.eval_t1, samples=args.samples, free_alpha=args.free_alpha,
+    )  # fmt: skip
+    print(
+        json.dumps({k: v for k, v in summary.items() if not isinstance(v, list | dict)}, indent=1)
+    )
+    print(f"[pendax] tuning report in {Path(args.out).resolve()}")
+    return 0
+
+
 def _info(args) -> int:
     import jax
     import jax.numpy as jnp
@@ -305,6 +321,26 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--no-figures", action="store_true")
     w.add_argument("--no-progress", action="store_true")
     w.set_defaults(func=_sweep)
+    t = sub.add_parser(
+        "tune", help="tune a1, a2, a12 (and k) by gradient descent through the solves"
+    )
+    t.add_argument("--objective", default="effort",
+                   help="effort | peak | settle | terminal | singular | robust | 'term=w,term=w,...'")  # fmt: skip
+    t.add_argument("--steps", type=int, default=20)
+    t.add_argument("--out", default="results/tune")
+    t.add_argument("--t1", type=_positive, default=3.0, help="horizon tuned over (s)")
+    t.add_argument(
+        "--eval-t1", type=_positive, default=None, help="horizon of the before/after check"
+    )
+    t.add_argument("--case", choices=["i", "ii", "iii"], default="i")
+    t.add_argument("--optimizer", choices=["adam", "lbfgs"], default="adam")
+    t.add_argument("--lr", type=_positive, default=None)
+    t.add_argument("--n", type=int, default=10)
+    t.add_argument(
+        "--samples", type=int, default=0, help="robust tuning over S sampled actual systems"
+    )
+    t.add_argument("--free-alpha", action="store_true")
+    t.set_defaults(func=_tune)
     i = sub.add_parser("info", help="print the paper system's parameters, M and F at rest")
     i.set_defaults(func=_info)
     return ap

@@ -363,7 +363,7 @@ def sweep_pendulums(
     chunk_size: int = 16,
     max_steps: int = 20_000,
     devices: list | None = None,
-    batching: str = "map",
+    batching: str = "vmap",
     progress: bool = False,
     callback: Callable[[int, int, float], None] | None = None,
 ) -> SweepResult:
