@@ -18,6 +18,8 @@ MODULES = {
     "kernel": "bench_kernel",
     "sweep": "bench_sweep",
     "singular": "bench_singular",
+    "tuning": "bench_tuning",
+    "scaling": "bench_scaling",
 }
 
 

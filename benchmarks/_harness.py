@@ -260,13 +260,15 @@ def _cell(s: str) -> str:
     return str(s).replace("|", "\\|").replace("\n", " ")
 
 
-ORDER = ("nominal", "uncertain", "sweep", "kernel", "singular")
+ORDER = ("nominal", "uncertain", "sweep", "kernel", "scaling", "tuning", "singular")
 TITLES = {
     "nominal": "Nominal closed loop, case (i), rtol 1e-7 / atol 1e-9",
     "uncertain": "Uncertain coupled system, case (i), rtol 1e-7 / atol 1e-10",
     "kernel": "Kernel: forward dynamics, closed-loop RHS, Jacobian (n = 10)",
     "sweep": "Monte-Carlo sweep throughput, case (i), density 7850 ± 150",
     "singular": "The A = 0 guard: V(t) fidelity against delta and tolerances",
+    "tuning": "Gradients through the stiff solves (tuning)",
+    "scaling": "Scaling in the number of bodies n",
 }
 
 

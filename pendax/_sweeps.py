@@ -224,7 +224,7 @@ def _solve_one(static, nominal, p, controller, smc, theta0, theta_f, p_actual):
     args = _Args(nominal, p, p_actual, controller, smc)
     z = jnp.zeros_like(theta0)
     sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(_error_vf), Rodas5P(), 0.0, t1, 1e-6, (z, z),
+        diffrax.ODETerm(_error_vf), Rodas5P(linear_solver="xla"), 0.0, t1, 1e-6, (z, z),
         args=args,
         saveat=diffrax.SaveAt(subs=[diffrax.SubSaveAt(steps=True, fn=_step_stats), diffrax.SubSaveAt(t1=True)]),
         stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol), max_steps=max_steps,

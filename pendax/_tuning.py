@@ -432,7 +432,7 @@ def _solve_one(gains, problem: TuningProblem, p_actual) -> Trajectory:
         y0 = (problem.theta0, z, jnp.zeros(2))
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(vf),
-        Rodas5P(),
+        Rodas5P(linear_solver="xla" if problem.batched else "lapack"),  # see AbstractRosenbrock
         0.0,
         problem.t1,
         problem.dt0,

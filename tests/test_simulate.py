@@ -36,10 +36,10 @@ def _v_deviation(res):
 
 @pytest.fixture(scope="module")
 def tight_runs(paper):
-    """The three cases with delta=1e-16, rtol 1e-8, atol 1e-12 (one compilation)."""
+    """The three cases with delta=1e-18, rtol 1e-8, atol 1e-12 (one compilation)."""
     p, th0 = paper
     return {
-        name: px.simulate(p, _controller(tf, 1e-16), th0, rtol=1e-8, atol=1e-12, save_steps=True)
+        name: px.simulate(p, _controller(tf, 1e-18), th0, rtol=1e-8, atol=1e-12, save_steps=True)
         for name, tf in CASES.items()
     }
 
@@ -110,8 +110,8 @@ def test_static_equilibrium_is_stable(paper, rng):
 # The three paper cases, 25 s: V(t) = V0 exp(-t)
 # --------------------------------------------------------------------------------------------
 
-# measured here (delta 1e-16, rtol 1e-8, atol 1e-12): max |V/(V0 e^-t) - 1|
-#   t <= 20 s: (i) 2.1e-6, (ii) 6.9e-6, (iii) 1.5e-6;  t <= 25 s: 4.1e-6, 1.4e-5, 2.6e-6
+# measured here (delta 1e-18, rtol 1e-8, atol 1e-12): max |V/(V0 e^-t) - 1| over 25 s
+#   (i) 3.8e-7, (ii) 1.1e-6, (iii) 6.8e-7 (benchmarks/bench_singular.py has the delta table)
 
 
 @pytest.mark.parametrize("case", CASES)
@@ -121,8 +121,7 @@ def test_paper_case_lyapunov_decay(tight_runs, case):
     t, dev = _v_deviation(res)
     assert t[-1] == 25.0
     assert np.all(np.isfinite(np.asarray(res.theta)))
-    assert dev[t <= 20.0].max() <= 1e-5, dev[t <= 20.0].max()
-    assert dev.max() <= 2e-5, dev.max()
+    assert dev.max() <= 1e-5, dev.max()
     # convergence to the target (V(25) = V0 e^-25)
     err = np.max(np.abs(np.asarray(res.theta[-1]) - CASES[case]))
     assert err < 1e-3, err
@@ -188,6 +187,23 @@ def test_before_crossing_matches_tight_explicit_solve(paper, default_run, tight_
 # --------------------------------------------------------------------------------------------
 # After it: V(t), convergence and torque peaks agree across solvers (states need not)
 # --------------------------------------------------------------------------------------------
+
+
+def test_same_V_as_kvaerno5(paper):
+    """Where diffrax's Kvaerno5 succeeds (it needs the coarser guard delta = 1e-12 to cross
+    A = 0), Rodas5P gives the same V(t): both trace V0 e^-t."""
+    import diffrax
+
+    p, th0 = paper
+    ctrl = _controller(np.pi, 1e-12)
+    kv = px.simulate(p, ctrl, th0, solver=diffrax.Kvaerno5(), max_steps=20_000)
+    r5 = px.simulate(p, ctrl, th0)
+    assert kv.success and r5.success
+    Vk, V5 = np.asarray(kv.V), np.asarray(r5.V)
+    t = np.asarray(r5.t)
+    assert np.max(np.abs(Vk / V5 - 1.0)[t <= 0.6]) <= 1e-7  # before the crossing
+    assert np.max(np.abs(Vk / V5 - 1.0)) <= 2e-3  # measured 4e-4: the guard's sliding cost
+    assert kv.stats["steps"] > r5.stats["steps"]
 
 
 def test_solver_independence_rodas4(default_run, rodas4_run):

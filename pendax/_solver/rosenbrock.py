@@ -19,9 +19,11 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import diffrax
+import equinox as eqx
 import jax
 import jax.flatten_util as jfu
 import jax.numpy as jnp
+import jax.scipy.linalg as jsl
 import jax.tree_util as jtu
 import numpy as np
 
@@ -226,9 +228,14 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
 
     Only ODEs (`diffrax.ODETerm`, or any term whose `vf_prod` is linear in `dt`) are
     supported; `y` may be any PyTree of floating arrays.
+
+    `linear_solver="lapack"` (default) uses LAPACK's LU; `"xla"` uses pendax's plain-XLA LU
+    (`pendax._linalg`), for solves that are `vmap`ped: jaxlib 0.10's batched LAPACK kernels can
+    deadlock XLA's CPU thread pool (the sweeps and robust tuning use it).
     """
 
     tableau: AbstractClassVar[RosenbrockTableau]
+    linear_solver: str = eqx.field(static=True, default="lapack")
     term_structure: ClassVar = diffrax.AbstractTerm
     interpolation_cls: ClassVar[Callable[..., RosenbrockInterpolation]] = RosenbrockInterpolation
 
@@ -273,10 +280,15 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
         jac_aug, g0 = jax.jacfwd(g_aug, has_aux=True)(z0)
         g_t = jac_aug[:, 0]
         g_y = jac_aug[:, 1:]
-        lu_piv = _linalg.lu_factor(jnp.eye(n, dtype=dtype) / tab.gamma - g_y)
-        # One LU per step; its inverse (n solves at once) turns each stage solve into a matvec,
-        # far cheaper than 2n sequential substitution steps per stage.
-        w_inv = _linalg.lu_solve(lu_piv, jnp.eye(n, dtype=dtype))
+        w = jnp.eye(n, dtype=dtype) / tab.gamma - g_y
+        if self.linear_solver == "lapack":
+            lu_piv = jsl.lu_factor(w)
+            solve = lambda r: jsl.lu_solve(lu_piv, r)
+        else:
+            # One LU per step; its inverse (n solves at once) turns each stage solve into a
+            # matvec, far cheaper than 2n sequential substitution steps per stage.
+            w_inv = _linalg.lu_solve(_linalg.lu_factor(w), jnp.eye(n, dtype=dtype))
+            solve = lambda r: w_inv @ r
 
         ks = []
         for i in range(s):
@@ -294,7 +306,7 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
             for j in range(i):
                 if tab.C[i, j] != 0:
                     rhs = rhs + tab.C[i, j] * ks[j]
-            ks.append(w_inv @ rhs)
+            ks.append(solve(rhs))
         K = jnp.stack(ks)  # (s, n)
 
         y1_flat = y0_flat + jnp.asarray(tab.b, dtype) @ K

@@ -1,0 +1,52 @@
+"""Cost of gradients through the stiff solves (issue: tuning): one value-and-gradient of a tuning
+objective against one forward evaluation of the same objective (same jitted solve, same gains),
+and the wall time of one Adam iteration, for the nominal and the uncertain system (case i)."""
+
+from __future__ import annotations
+
+import time
+
+import jax
+
+from ._harness import median, record
+
+NAME = "tuning"
+
+
+def _timed(fn, reps):
+    fn()  # compile
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        ts.append(time.perf_counter() - t0)
+    return median(ts)
+
+
+def run(quick: bool) -> list[dict]:
+    import pendax as px
+
+    reps = 2 if quick else 5
+    t1 = 0.5 if quick else 2.0
+    recs = []
+    for label, uncertain, weights in (
+        ("nominal (effort + terminal)", False, {"effort": 1.0, "terminal": 1.0}),
+        ("uncertain (track + Qu)", True, {"track": 1.0, "Qu": 1.0}),
+    ):
+        prob = px.make_problem("i", t1=t1, uncertain=uncertain)
+        gm = px.GainMap()
+        z = gm.to_z({"a1": 1.0, "a2": 1.0, "a12": 0.5, "k": 10.0, "eps": 1e-4, "beta": 1e5})
+        f = px.make_objective(prob, weights, gm)
+        vg = px.value_and_grad(prob, weights, gm)
+        t_f = _timed(lambda f=f, z=z: f(z)[0], reps)
+        t_vg = _timed(lambda vg=vg, z=z: vg(z)[1], reps)
+        recs.append(record(NAME, f"value-and-gradient / forward, {label}, T = {t1} s", t_vg / t_f, "×",
+                           goal="≤ 5×", goal_met=t_vg / t_f <= 5.0, quick=quick, headline=not uncertain,
+                           details=f"forward {t_f * 1e3:.1f} ms, value-and-grad {t_vg * 1e3:.1f} ms (reverse mode, RecursiveCheckpointAdjoint)"))  # fmt: skip
+        names = ("a1", "a12") if not uncertain else ("k",)
+        t0 = time.perf_counter()
+        res = px.tune(prob, weights, names=names, steps=3, progress=False)
+        per_it = (time.perf_counter() - t0) / max(len(res.history), 1)
+        recs.append(record(NAME, f"wall time per Adam iteration, {label}", per_it, "s", quick=quick,
+                           details=f"{len(res.history)} iterations incl. first-call compilation"))  # fmt: skip
+    return recs
