@@ -111,7 +111,7 @@ def test_static_equilibrium_is_stable(paper, rng):
 # --------------------------------------------------------------------------------------------
 
 # measured here (delta 1e-18, rtol 1e-8, atol 1e-12): max |V/(V0 e^-t) - 1| over 25 s
-#   (i) 3.8e-7, (ii) 1.1e-6, (iii) 6.8e-7 (benchmarks/bench_singular.py has the delta table)
+#   (i) 3.7e-7, (ii) 2.3e-6, (iii) 2.5e-7 (benchmarks/bench_singular.py has the delta table)
 
 
 @pytest.mark.parametrize("case", CASES)
