@@ -182,3 +182,27 @@ def px_key(i):
     import jax
 
     return jax.random.PRNGKey(i)
+
+
+_MEMORY_SCRIPT = """
+import resource, sys
+import pendax as px
+case = px.paper_case("i", n=3)
+res = px.sweep(case.p, case.controller, case.smc, case.theta0, px.paper_uncertainty(3), int(sys.argv[1]),
+               seed=0, t1=0.3, chunk_size=4, max_steps=20_000)
+assert res.stats["success"].all()
+print("MAXRSS", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+"""
+
+
+def test_peak_memory_does_not_grow_with_samples():
+    """Chunking bounds memory: 256 samples peak at the same resident size as 8 (same chunk).
+    Each sample's per-step buffer is 20,000 x 5 float64 = 0.8 MB: unchunked, 256 samples would
+    add ~200 MB to a ~0.7 GB process."""
+    rss = {}
+    for n in (8, 256):
+        r = subprocess.run([sys.executable, "-c", _MEMORY_SCRIPT, str(n)], capture_output=True, text=True,
+                           timeout=600, env={**os.environ, "XLA_FLAGS": NO_EIGEN})  # fmt: skip
+        assert r.returncode == 0, r.stderr[-2000:]
+        rss[n] = int(r.stdout.split("MAXRSS")[-1])
+    assert rss[256] <= 1.1 * rss[8], rss
