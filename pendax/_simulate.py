@@ -94,6 +94,14 @@ class CoupledVectorField(eqx.Module):
         return thetadot, d.thetadd, thetadot_a, thetadd_a
 
 
+def _state_vector(name: str, v, n: int, default=None) -> Array:
+    """`v` as a float64 `(n,)` array (`default` when `v is None`), or a `ValueError` naming it."""
+    v = default if v is None else jnp.asarray(v, dtype=jnp.float64)
+    if v.shape != (n,):
+        raise ValueError(f"{name}: expected shape ({n},), got {v.shape}.")
+    return v
+
+
 def _check_tolerances(rtol, atol, t1):
     for name, v in (("rtol", rtol), ("atol", atol)):
         if not (np.isfinite(v) and v > 0):
@@ -140,10 +148,10 @@ def _solve(vf, solver, controller_ss, y0, t1, ts, dt0, max_steps, save_steps, pr
     )
 
 
-def _timed_solve(args, kwargs):
-    """Run the jitted solve twice if asked to time compilation apart from the run."""
+def _timed_solve(args):
+    """The jitted solve and its wall time (compilation included on a first call)."""
     t0 = time.perf_counter()
-    sol = _solve(*args, **kwargs)
+    sol = _solve(*args)
     jax.block_until_ready(sol.ys)
     return sol, time.perf_counter() - t0
 
@@ -221,19 +229,14 @@ def simulate(
     reason and a hint (`throw=False` returns the result with `success=False`).
     """
     _check_tolerances(rtol, atol, t1)
-    theta0 = jnp.asarray(theta0, dtype=jnp.float64)
-    if theta0.shape != (p.n,):
-        raise ValueError(f"theta0: expected shape ({p.n},), got {theta0.shape}.")
-    thetadot0 = jnp.zeros_like(theta0) if thetadot0 is None else jnp.asarray(thetadot0, jnp.float64)
-    if thetadot0.shape != (p.n,):
-        raise ValueError(f"thetadot0: expected shape ({p.n},), got {thetadot0.shape}.")
+    theta0 = _state_vector("theta0", theta0, p.n)
+    thetadot0 = _state_vector("thetadot0", thetadot0, p.n, jnp.zeros(p.n))
     solver = Rodas5P() if solver is None else solver
     ss = stepsize_controller or diffrax.PIDController(rtol=rtol, atol=atol)
     ts = jnp.asarray(_default_ts(t1, dt_save) if ts is None else ts, dtype=jnp.float64)
     sol, wall = _timed_solve(
         (NominalVectorField(p, controller), solver, ss, (theta0, thetadot0), t1, ts, dt0,
          max_steps, save_steps, progress),
-        {},
     )  # fmt: skip
     success = bool(sol.result == diffrax.RESULTS.successful)
     if throw:
@@ -324,21 +327,16 @@ def simulate_uncertain(
     _check_tolerances(rtol, atol, t1)
     if p_actual.n != p.n:
         raise ValueError(f"p_actual: has n = {p_actual.n} bodies, the nominal pendulum has {p.n}.")
-    theta0 = jnp.asarray(theta0, dtype=jnp.float64)
-    if theta0.shape != (p.n,):
-        raise ValueError(f"theta0: expected shape ({p.n},), got {theta0.shape}.")
-    thetadot0 = jnp.zeros_like(theta0) if thetadot0 is None else jnp.asarray(thetadot0, jnp.float64)
-    theta_a0 = theta0 if theta_a0 is None else jnp.asarray(theta_a0, jnp.float64)
-    thetadot_a0 = thetadot0 if thetadot_a0 is None else jnp.asarray(thetadot_a0, jnp.float64)
-    for name, v in (("thetadot0", thetadot0), ("theta_a0", theta_a0), ("thetadot_a0", thetadot_a0)):
-        if v.shape != (p.n,):
-            raise ValueError(f"{name}: expected shape ({p.n},), got {v.shape}.")
+    theta0 = _state_vector("theta0", theta0, p.n)
+    thetadot0 = _state_vector("thetadot0", thetadot0, p.n, jnp.zeros(p.n))
+    theta_a0 = _state_vector("theta_a0", theta_a0, p.n, theta0)
+    thetadot_a0 = _state_vector("thetadot_a0", thetadot_a0, p.n, thetadot0)
     solver = Rodas5P() if solver is None else solver
     ss = stepsize_controller or diffrax.PIDController(rtol=rtol, atol=atol)
     ts = jnp.asarray(_default_ts(t1, dt_save) if ts is None else ts, dtype=jnp.float64)
     vf = CoupledVectorField(p, p_actual, controller, smc)
     y0 = (theta0, thetadot0, theta_a0, thetadot_a0)
-    sol, wall = _timed_solve((vf, solver, ss, y0, t1, ts, dt0, max_steps, False, progress), {})
+    sol, wall = _timed_solve((vf, solver, ss, y0, t1, ts, dt0, max_steps, False, progress))
     success = bool(sol.result == diffrax.RESULTS.successful)
     if throw:
         _raise_on_failure(sol, "The coupled nominal + actual solve")

@@ -40,7 +40,7 @@ from ._control import LyapunovController, SlidingModeController
 from ._dynamics import forward_dynamics
 from ._pendulum import PAPER_DENSITY, Pendulum, _concrete
 from ._robust import beta_required
-from ._simulate import NominalVectorField
+from ._simulate import NominalVectorField, _check_tolerances
 from ._solver import Rodas5P
 
 __all__ = [
@@ -385,9 +385,7 @@ def sweep_pendulums(
     samples = int(jax.tree_util.tree_leaves(actuals)[0].shape[0])
     if not (isinstance(chunk_size, int | np.integer) and chunk_size > 0):
         raise ValueError(f"chunk_size: must be a positive integer, got {chunk_size!r}.")
-    for name, v in (("t1", t1), ("rtol", rtol), ("atol", atol)):
-        if not (np.isfinite(v) and v > 0):
-            raise ValueError(f"{name}: must be positive, got {v}.")
+    _check_tolerances(rtol, atol, t1)
     if actuals.m.ndim != 2 or actuals.m.shape[1] != p.n:
         raise ValueError(
             f"actuals: expected a batch of pendulums with n = {p.n}, got m of shape {actuals.m.shape}."
