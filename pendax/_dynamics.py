@@ -140,24 +140,24 @@ def generalized_forces(
     return -(s @ thetadot**2 + damping_forces(p, thetadot) + gravity_forces(p, theta))
 
 
-@jax.custom_jvp
 def spd_solve(a: Float[Array, "n n"], rhs: Float[Array, "n ..."]) -> Float[Array, "n ..."]:
     r"""Solve $a x = \mathrm{rhs}$ for symmetric positive definite $a$ by Cholesky.
 
-    Its JVP, $\dot x = a^{-1}(\dot{\mathrm{rhs}} - \dot a x)$, reuses the one factorisation:
-    differentiating through `cholesky` itself costs ~50× more under `jacfwd` (NOTES.md).
-    The factorisation avoids LAPACK (see `pendax._linalg`: batched LAPACK can hang on CPU).
+    A `jax.lax.custom_linear_solve`: its derivatives, $\dot x = a^{-1}(\dot{\mathrm{rhs}} - \dot a x)$
+    and the transpose, are solves with the same $a$, never derivatives of the factorisation
+    (differentiating through `cholesky` costs ~50× more under `jacfwd`, NOTES.md). The solve is
+    LAPACK for one matrix and plain XLA once `vmap` batches $a$ (`pendax._linalg`).
     """
-    return _linalg.cho_solve(_linalg.cholesky(a), rhs)
-
-
-@spd_solve.defjvp
-def _spd_solve_jvp(primals, tangents):
-    a, rhs = primals
-    da, drhs = tangents
-    factor = _linalg.cholesky(a)
-    x = _linalg.cho_solve(factor, rhs)
-    return x, _linalg.cho_solve(factor, drhs - da @ x)
+    rhs = jnp.asarray(rhs)
+    vec = rhs.ndim == 1
+    r = rhs[:, None] if vec else rhs
+    x = jax.lax.custom_linear_solve(
+        lambda v: a @ v,
+        r,
+        solve=lambda _, v: _linalg.spd_solve_dispatch(a, v),
+        symmetric=True,
+    )
+    return x[:, 0] if vec else x
 
 
 @jax.jit

@@ -5,8 +5,10 @@ matrices over XLA's intra-op thread pool and block until it is done; two such ba
 running side by side (as the thunk executor schedules independent operations) can occupy every
 pool thread and wait forever (seen here on 2 cores; fixed upstream only in jaxlib ≥ 0.11.2,
 which needs Python ≥ 3.12). pendax's matrices are 10×10 to 40×40 and are batched by `vmap`
-in sweeps and tuning, so it factors them with these loops instead: they vectorise under
-`vmap`, differentiate, and never touch the thread pool.
+in sweeps and tuning, so a batched factorisation uses these loops instead: they vectorise
+under `vmap`, differentiate, and never touch the thread pool. One matrix at a time (a single
+solve, and its `jacfwd`) still goes to LAPACK through `spd_solve_dispatch`, ~1.8× faster
+end to end on case (i).
 """
 
 from __future__ import annotations
@@ -15,7 +17,14 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float, Int
 
-__all__ = ["cholesky", "cho_solve", "lu_factor", "lu_solve", "max_eigenvalue_spd"]
+__all__ = [
+    "cholesky",
+    "cho_solve",
+    "lu_factor",
+    "lu_solve",
+    "max_eigenvalue_spd",
+    "spd_solve_dispatch",
+]
 
 UNROLL_MAX = 0
 
@@ -110,3 +119,26 @@ def max_eigenvalue_spd(a: Float[Array, "n n"], iterations: int = 200) -> Float[A
 
     v = jax.lax.fori_loop(0, iterations, body, jnp.ones(n) / jnp.sqrt(n))
     return v @ a @ v
+
+
+@jax.custom_batching.custom_vmap
+def spd_solve_dispatch(a: Float[Array, "n n"], b: Float[Array, "n ..."]) -> Float[Array, "n ..."]:
+    """Solve $ax = b$ for SPD `a`: LAPACK (`potrf`/`trsm`) while `a` is a single matrix, the
+    plain-XLA loops above once `vmap` batches `a` (batched LAPACK can hang, module docstring).
+
+    A batch of right-hand sides for one matrix (as `jacfwd` makes) stays one LAPACK call.
+    Not differentiable itself: use it as the `solve` of `jax.lax.custom_linear_solve`.
+    """
+    return jax.scipy.linalg.cho_solve((jnp.linalg.cholesky(a), True), b)
+
+
+@spd_solve_dispatch.def_vmap
+def _spd_solve_vmap(axis_size, in_batched, a, b):
+    a_batched, b_batched = in_batched
+    if a_batched:
+        b = b if b_batched else jnp.broadcast_to(b, (axis_size, *b.shape))
+        return jax.vmap(lambda ai, bi: cho_solve(cholesky(ai), bi))(a, b), True
+    # One matrix, many right-hand sides: move the batch axis into the columns of b.
+    cols = jnp.moveaxis(b, 0, -1)
+    x = spd_solve_dispatch(a, cols.reshape(cols.shape[0], -1)).reshape(cols.shape)
+    return jnp.moveaxis(x, -1, 0), True

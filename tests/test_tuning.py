@@ -15,10 +15,8 @@ import pytest
 from pendax import _tuning as tu
 
 N, T = 3, 0.5  # before the A = 0 grazing (t* ~ 0.64 s): the trajectory is smooth
-# AD vs central FD: the issue asks for 1e-5. Measured with LAPACK factorisations everywhere:
-# 2e-8; with pendax's plain-XLA Cholesky (needed against the jaxlib 0.10 thread-pool deadlock)
-# 1e-6 .. 1e-4, varying with the step sequence. Until that is understood the check is 5e-4.
-GRAD_RTOL = 5e-4
+# AD vs central FD, relative (the issue's bound). Measured: nominal ~1e-8, uncertain <= 8e-6.
+GRAD_RTOL = 1e-5
 TIGHT = dict(rtol=1e-10, atol=1e-12)
 
 
