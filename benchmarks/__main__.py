@@ -1,6 +1,6 @@
-"""`python -m benchmarks [--quick] [--only NAME[,NAME]]`: run the benchmarks, write
-benchmarks/results/<name>.json (quick: benchmarks/results/quick/) and, for full runs,
-regenerate the tables in benchmarks/README.md."""
+"""`python -m benchmarks [--quick] [--only NAME[,NAME]] [--results DIR]`: run the benchmarks,
+write benchmarks/results/<name>.json (quick: benchmarks/results/quick/; or DIR) and, for full
+runs into the default folder, regenerate the tables in benchmarks/README.md."""
 
 from __future__ import annotations
 
@@ -33,6 +33,7 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--only", default=None, help=f"comma-separated subset of {', '.join(MODULES)}")
     ap.add_argument("--no-readme", action="store_true", help="do not regenerate README tables")
+    ap.add_argument("--results", default=None, help="write the JSON files here instead")
     a = ap.parse_args(argv)
     H.set_command(
         "python -m benchmarks"
@@ -65,7 +66,7 @@ def main(argv=None) -> int:
                     details=f"{type(exc).__name__}: {exc}",
                 )
             ]
-        path = H.write_results(name, recs, a.quick)
+        path = H.write_results(name, recs, a.quick, a.results)
         for r in recs:
             ratio = "" if r["ratio"] is None else f"  ratio {H.fmt_ratio(r['ratio'])}"
             goal = (
@@ -76,7 +77,7 @@ def main(argv=None) -> int:
             )
             print(f"  {r['figure']}: {H.fmt(r['value'])} {r['unit']}{ratio}{goal}", flush=True)
         print(f"   -> {path} ({time.perf_counter() - t0:.1f} s)", flush=True)
-    if not a.quick and not a.no_readme:
+    if not a.quick and not a.no_readme and a.results is None:
         if H.regenerate_readme():
             print(f"README tables regenerated: {H.README}")
     print(f"total {time.perf_counter() - t_all:.1f} s" + (f"; FAILED: {failed}" if failed else ""))

@@ -205,8 +205,9 @@ def record(
     return _clean(r)
 
 
-def write_results(name: str, records: list[dict], quick: bool) -> Path:
-    out = (RESULTS / "quick") if quick else RESULTS
+def write_results(name: str, records: list[dict], quick: bool, out: Path | None = None) -> Path:
+    """Write `records` to `<out>/<name>.json` (default: results/, or results/quick/ for --quick)."""
+    out = Path(out) if out is not None else (RESULTS / "quick") if quick else RESULTS
     out.mkdir(parents=True, exist_ok=True)
     path = out / f"{name}.json"
     path.write_text(json.dumps(_clean(records), indent=1, allow_nan=False) + "\n")
@@ -252,6 +253,13 @@ def fmt_ratio(r) -> str:
     return "—" if r is None else f"{fmt(float(r))}×"
 
 
+def _row(r: dict, goal: str, last: str) -> str:
+    """One markdown table row: figure, value, baseline, ratio, `goal`, `last`."""
+    base = "—" if r["baseline"] is None else f"{r['baseline']}: {fmt(r['baseline_value'])}"
+    cells = (r["figure"], f"{fmt(r['value'])} {r['unit']}", base, fmt_ratio(r["ratio"]), goal, last)
+    return "| " + " | ".join(_cell(c) for c in cells) + " |"
+
+
 def _met(m) -> str:
     return "—" if m is None else ("**met**" if m else "**missed**")
 
@@ -294,24 +302,8 @@ def tables_markdown(results: dict[str, list[dict]]) -> str:
     lines.append("| headline figure | pendax | baseline | ratio (>1: pendax better) | goal | |")
     lines.append("|---|---|---|---|---|---|")
     for r in all_recs:
-        if not r.get("headline"):
-            continue
-        base = "—" if r["baseline"] is None else f"{r['baseline']}: {fmt(r['baseline_value'])}"
-        lines.append(
-            "| "
-            + " | ".join(
-                _cell(c)
-                for c in (
-                    r["figure"],
-                    f"{fmt(r['value'])} {r['unit']}",
-                    base,
-                    fmt_ratio(r["ratio"]),
-                    r["goal"] or "—",
-                    _met(r["goal_met"]),
-                )
-            )
-            + " |"
-        )
+        if r.get("headline"):
+            lines.append(_row(r, r["goal"] or "—", _met(r["goal_met"])))
     for key in list(ORDER) + [k for k in results if k not in ORDER]:
         recs = results.get(key)
         if not recs:
@@ -320,23 +312,8 @@ def tables_markdown(results: dict[str, list[dict]]) -> str:
         lines.append("| figure | value | baseline | ratio | goal | details |")
         lines.append("|---|---|---|---|---|---|")
         for r in recs:
-            base = "—" if r["baseline"] is None else f"{r['baseline']}: {fmt(r['baseline_value'])}"
             goal = "—" if not r["goal"] else f"{r['goal']} ({_met(r['goal_met'])})"
-            lines.append(
-                "| "
-                + " | ".join(
-                    _cell(c)
-                    for c in (
-                        r["figure"],
-                        f"{fmt(r['value'])} {r['unit']}",
-                        base,
-                        fmt_ratio(r["ratio"]),
-                        goal,
-                        r.get("details", ""),
-                    )
-                )
-                + " |"
-            )
+            lines.append(_row(r, goal, r.get("details", "")))
     cmds = sorted({r["command"] for r in all_recs})
     lines += ["", "Commands: " + "; ".join(f"`{c}`" for c in cmds) + "."]
     return "\n".join(lines)

@@ -21,16 +21,14 @@ pytestmark = pytest.mark.skipif(
 )
 
 
-def test_quick_kernel_writes_json():
+def test_quick_kernel_writes_json(tmp_path):
     from benchmarks._harness import REQUIRED_KEYS
 
-    out = ROOT / "benchmarks" / "results" / "quick" / "kernel.json"
+    out = tmp_path / "kernel.json"
     readme = ROOT / "benchmarks" / "README.md"
     before = readme.read_text() if readme.exists() else None
-    if out.exists():
-        out.unlink()
     proc = subprocess.run(
-        [sys.executable, "-m", "benchmarks", "--quick", "--only", "kernel"],
+        [sys.executable, "-m", "benchmarks", "--quick", "--only", "kernel", "--results", str(tmp_path)],
         cwd=ROOT, capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
