@@ -218,8 +218,9 @@ class RosenbrockInterpolation(diffrax.AbstractLocalInterpolation):
 class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
     r"""Generic linearly-implicit Rosenbrock method with an exact Jacobian.
 
-    Per step: one `jax.jacfwd` of the vector field w.r.t. the (ravelled) state, augmented
-    with one extra tangent for $\partial f/\partial t$; one LU factorisation
+    Per step: one `jax.jacfwd` of the vector field w.r.t. the (ravelled) state at fixed $t$
+    and one JVP in $t$ for $\partial f/\partial t$ (so parts that depend on $t$ alone, such as
+    an interpolated reference trajectory, are differentiated once, not $n + 1$ times); one LU factorisation
     (`jax.scipy.linalg.lu_factor`) of $I/\gamma - hJ$ reused by all stages; and `s`
     right-hand-side evaluations (`s` = number of stages; the first one is the primal of the
     Jacobian pass). The error estimate is the difference to the embedded method. Non-finite
@@ -272,14 +273,11 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
             out = terms.vf_prod(t, unravel(y_flat), args, control)
             return jfu.ravel_pytree(out)[0].astype(dtype)
 
-        def g_aug(z):
-            out = g(z[0], z[1:])
-            return out, out
-
-        z0 = jnp.concatenate([t0[None], y0_flat])
-        jac_aug, g0 = jax.jacfwd(g_aug, has_aux=True)(z0)
-        g_t = jac_aug[:, 0]
-        g_y = jac_aug[:, 1:]
+        # ∂g/∂t by one JVP and ∂g/∂y by jacfwd at fixed t: terms that depend on t only (the
+        # interpolated nominal state of a sweep's error dynamics) then get one tangent, not
+        # n + 1; XLA merges the two primal evaluations.
+        g0, g_t = jax.jvp(lambda t: g(t, y0_flat), (t0,), (jnp.ones_like(t0),))
+        g_y = jax.jacfwd(lambda y: g(t0, y))(y0_flat)
         w = jnp.eye(n, dtype=dtype) / tab.gamma - g_y
         if self.linear_solver == "lapack":
             lu_piv = jsl.lu_factor(w)
@@ -333,8 +331,7 @@ class Rodas5P(AbstractRosenbrock):
     matrix from OrdinaryDiffEq.jl, `lib/OrdinaryDiffEqRosenbrock/src/rosenbrock_tableaus.jl`
     (`Rodas5PTableau`).
 
-    Cost per step: 8 RHS evaluations, one Jacobian (`jax.jacfwd`, with ∂f/∂t as one extra
-    tangent), one LU factorisation, 8 triangular solves.
+    Cost per step: 8 RHS evaluations, one Jacobian (`jax.jacfwd`, plus ∂f/∂t by one JVP), one LU factorisation, 8 triangular solves.
     """
 
     tableau: ClassVar[RosenbrockTableau] = _RODAS5P
@@ -359,7 +356,7 @@ def rosenbrock_stats(solver: AbstractRosenbrock, sol: diffrax.Solution) -> dict[
 
     Every attempted step (accepted or rejected) costs exactly `s` RHS evaluations
     (`s = solver.tableau.num_stages`: 8 for Rodas5P, 6 for Rodas4), one Jacobian (a
-    `jax.jacfwd` with `n + 1` tangents, the extra one giving ∂f/∂t) and one LU
+    `jax.jacfwd` with `n` tangents and a JVP in t for ∂f/∂t) and one LU
     factorisation, so all counts follow from `sol.stats`. Not counted: the two `solver.func`
     calls diffrax makes to pick the initial step when `dt0=None`.
 
