@@ -129,6 +129,22 @@ def time_calls(fn: Callable[[], Any], repeats: int, block: Callable[[Any], Any] 
     return ts
 
 
+def simulation_runs(call: Callable[[], Any], repeats: int):
+    """A pendax simulation timed the pendax way: the first call (compile + run) apart, then up
+    to `repeats` runs (stopping at a failed one). Returns (first_call_s, last result,
+    [result.wall_time_s, ...])."""
+    t0 = time.perf_counter()
+    r = call()
+    first = time.perf_counter() - t0
+    walls = []
+    for _ in range(max(1, repeats)):
+        r = call()
+        walls.append(r.wall_time_s)
+        if not r.success:
+            break
+    return first, r, walls
+
+
 def per_call(fn: Callable[[], Any], block: Callable[[Any], Any], min_time=0.2, batches=5):
     """Median over `batches` of the mean time per call of a loop lasting ≥ min_time/batches.
     The result of every call is blocked on (so this includes dispatch)."""
@@ -274,7 +290,7 @@ TITLES = {
     "uncertain": "Uncertain coupled system, case (i), rtol 1e-7 / atol 1e-10",
     "kernel": "Kernel: forward dynamics, closed-loop RHS, Jacobian (n = 10)",
     "sweep": "Monte-Carlo sweep throughput, case (i), density 7850 ± 150",
-    "singular": "The A = 0 guard: V(t) fidelity against delta and tolerances",
+    "singular": "The A = 0 guard: V(t) fidelity and constraint residual against guard, delta, tolerances",
     "tuning": "Gradients through the stiff solves (tuning)",
     "scaling": "Scaling in the number of bodies n",
 }

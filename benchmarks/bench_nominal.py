@@ -9,11 +9,9 @@ and its time is NOT turned into a ratio.
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 
-from ._harness import median, record
+from ._harness import median, record, simulation_runs
 
 NAME = "nominal"
 V_TOL = 1e-3
@@ -62,14 +60,7 @@ def _pendax(case, t1, solver, repeats, max_steps, **kw):
             **kw,
         )
 
-    t0 = time.perf_counter()
-    r = call()
-    first = time.perf_counter() - t0
-    second = call()
-    walls = [second.wall_time_s]
-    if r.success:
-        for _ in range(max(0, repeats - 1)):
-            walls.append(call().wall_time_s)
+    first, second, walls = simulation_runs(call, repeats)
     t, V = np.asarray(second.t), np.asarray(second.V)
     fin = np.isfinite(V)
     t_reached = float(t[fin][-1]) if fin.any() else 0.0
@@ -80,7 +71,7 @@ def _pendax(case, t1, solver, repeats, max_steps, **kw):
         message=second.message,
         first_call_s=first,
         second_call_s=second.wall_time_s,
-        compile_s=first - second.wall_time_s,
+        compile_s=first - median(walls),
         walls=walls,
         run_s=median(walls),
         stats=second.stats,

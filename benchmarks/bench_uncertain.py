@@ -9,11 +9,9 @@ part solved, and labelled so.
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 
-from ._harness import median, record
+from ._harness import median, record, simulation_runs
 from .bench_nominal import DELTA, _v_rel_dev, v_agrees
 
 NAME = "uncertain"
@@ -46,13 +44,7 @@ def run(quick: bool) -> list[dict]:
             throw=False,
         )
 
-    t0 = time.perf_counter()
-    r = call()
-    first = time.perf_counter() - t0
-    walls = []
-    for _ in range(reps):
-        r = call()
-        walls.append(r.wall_time_s)
+    first, r, walls = simulation_runs(call, reps)
     if not r.success:
         raise RuntimeError(f"pendax uncertain solve failed: {r.message}")
     tpx = median(walls)
