@@ -43,6 +43,7 @@ def _summary_nominal(case, res, res_timed, compile_s, args, solver_name, a2):
         "atol": args.atol,
         "solver": solver_name,
         "delta": float(case.controller.delta),
+        "guard": case.controller.guard,
         "success": bool(res.success),
         **{k: v for k, v in res_timed.stats.items()},
         "wall_time_s": res_timed.wall_time_s,
@@ -175,7 +176,7 @@ def _reproduce(args) -> int:
     cases = ["i", "ii", "iii"] if args.case == "all" else [args.case]
     out = Path(args.out)
     for name in cases:
-        case = px.paper_case(name, start=args.start, delta=args.delta)
+        case = px.paper_case(name, start=args.start, delta=args.delta, guard=args.guard)
         t0 = time.perf_counter()
         print(f"[pendax] case ({name}): theta_f = {case.theta_final:.6f}, nominal ...", flush=True)
         s = _run_nominal(px, case, args, out / f"case_{name}")
@@ -302,6 +303,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--atol-uncertain", type=_positive, default=1e-10, help="coupled atol (paper: 1e-10)"
     )
     r.add_argument("--delta", type=_nonneg, default=None, help="A = 0 guard of the controller")
+    r.add_argument(
+        "--guard",
+        choices=("tikhonov", "exact"),
+        default="tikhonov",
+        help="how the A = 0 layer is treated: Tikhonov (default) or exact (A θ̈ = b kept to "
+        "round-off; more steps)",
+    )
     r.add_argument("--start", choices=["equilibrium", "zero"], default="equilibrium")
     r.add_argument("--no-figures", action="store_true")
     r.add_argument("--no-gif", action="store_true")

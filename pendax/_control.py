@@ -12,6 +12,26 @@ which equals $K^+(b - AM^{-1}Q)$ unless $K \lesssim \delta V$. The guard scales 
 leaves the final convergence ($K \propto V$ as $V \to 0$) untouched; `delta = 1e-15` by
 default (measured in `benchmarks/bench_singular.py`; NOTES.md: $\ge 10^{-8}$ visibly changes the run).
 Values and gradients are finite everywhere, $A = 0$ and $V = 0$ included.
+
+**The exact guard** (`guard="exact"`, for the quadratic V of Eq. 35). Tikhonov alone
+weakens the constraint inside the layer $K \lesssim \mu$: $A\ddot\theta - b = -\sigma r$ with
+$\sigma = \mu^2/(K^2 + \mu^2)$, and V drifts from $V_0e^{-\alpha t}$ by $O(\sqrt\delta)$.
+For Eq. (35) $b = A\cdot g + h$ exactly (`QuadraticLyapunov.constraint_split`, $h = 0$ for
+$\alpha = 2a_{12}/a_2$), so the smooth force $M(g - M^{-1}Q)$, which gives $\ddot\theta = g$,
+satisfies the constraint for every $A$, $A = 0$ included. pendax hands over to it inside the
+layer,
+
+$$Q^C = A^T\lambda + \sigma\,M(g - M^{-1}Q), \qquad A M^{-1} Q^C = (1-\sigma) r + \sigma r = r,$$
+
+so $A\ddot\theta = b$ holds to round-off everywhere (up to $\sigma h$ when $\alpha < 2a_{12}/a_2$)
+and V(t) follows $V_0 e^{-\alpha t}$ to the integration error, independent of $\delta$; outside
+the layer ($\sigma \approx 0$) $Q^C$ is the minimum-norm force of Eq. (34). `guard="tikhonov"`
+(the default) keeps the plain regularisation; a user V (no split) and several constraint rows
+always use it. Measured (`benchmarks/bench_singular.py`): with rtol 1e-8 / atol 1e-12 and
+$\delta = 10^{-18}$ the exact guard gives max $|A\ddot\theta - b|/(\alpha V) \le 1.2\cdot10^{-10}$
+and V within 1.4e-7 of $V_0e^{-t}$ over 25 s in all three cases (Tikhonov: up to 3e-5 and 1.5e-5),
+but it needs 7–25× more steps, can stall at the paper's tolerances (case iii) and its
+trajectories are much rougher to differentiate, hence not the default.
 """
 
 from __future__ import annotations
@@ -49,6 +69,7 @@ def fundamental_control(
     N: Float[Array, "n n"] | None = None,
     mu: Float[ArrayLike, ""] = 0.0,
     split: tuple[Float[Array, " n"], Float[Array, ""]] | None = None,
+    guard: str = "tikhonov",
 ) -> tuple[Float[Array, " n"], Float[Array, " m"]]:
     r"""The control force of the fundamental equation, Eq. (34), for constraints $A\ddot\theta = b$.
 
@@ -58,11 +79,15 @@ def fundamental_control(
     `N=None` means $N = M^{-1}$, where $Y = A^T$ and Eq. (36) results. `mu` is the Tikhonov guard
     on $K^+$ (module docstring). `A` may have several rows. For one constraint, `split = (g, h)`
     with $b = A\cdot g + h$ (e.g. `QuadraticLyapunov.constraint_split`) forms
-    $r = A\cdot(g - z) + h$ without cancellation.
+    $r = A\cdot(g - z) + h$ without cancellation, and with `guard="exact"` adds
+    $\sigma M(g - z)$, $\sigma = \mu^2/(k^2 + \mu^2)$, which keeps $A\ddot\theta = b$ exact
+    inside the guarded layer (module docstring).
 
     **Returns:** `(Q_c, lam)`, the force and the multipliers $\lambda = K^+ r$ (so
     $Q^C = Y\lambda$).
     """
+    if guard not in ("exact", "tikhonov"):
+        raise ValueError(f"guard: must be 'exact' or 'tikhonov', got {guard!r}.")
     A = jnp.atleast_2d(A)
     b = jnp.atleast_1d(b)
     rhs = jnp.concatenate([Q[:, None], A.T], axis=1)
@@ -75,6 +100,9 @@ def fundamental_control(
     if A.shape[0] == 1:
         k = K[0, 0]
         lam = _safe_ratio(k * r[0], k * k + mu2)[None]
+        if split is not None and guard == "exact":
+            sigma = _safe_ratio(mu2, k * k + mu2)
+            return Y @ lam + sigma * (M @ (split[0] - z)), lam
     else:
         K = 0.5 * (K + K.T)
         lam = _tikhonov(K, r, mu2)
@@ -114,7 +142,10 @@ class LyapunovController(eqx.Module):
     - `N`: the weight of Eq. (33): `None` for $N = M^{-1}$ (Eq. 36, the paper's choice and
       the fast default), a constant SPD `(n, n)` array, or a callable `N(theta) -> (n, n)`;
     - `delta`: the relative Tikhonov guard of the singular manifold $A = 0$ (module docstring),
-      $\mu = \delta V$; `delta = 0` disables it.
+      $\mu = \delta V$; `delta = 0` disables it;
+    - `guard`: `"tikhonov"` (default) or `"exact"` (hand over to the constraint-preserving
+      force inside the layer, so $A\ddot\theta = b$ holds to round-off; Eq. 35's V only;
+      module docstring).
     """
 
     V: AbstractLyapunov
@@ -122,10 +153,13 @@ class LyapunovController(eqx.Module):
     delta: Float[Array, ""] = eqx.field(
         default=1e-15, converter=lambda x: jnp.asarray(x, jnp.float64)
     )
+    guard: str = eqx.field(default="tikhonov", static=True)
 
     def __check_init__(self):
         if not isinstance(self.V, AbstractLyapunov):
             raise ValueError("V: must be an AbstractLyapunov (e.g. QuadraticLyapunov).")
+        if self.guard not in ("exact", "tikhonov"):
+            raise ValueError(f"guard: must be 'exact' or 'tikhonov', got {self.guard!r}.")
         c = _concrete(self.delta)
         if c is not None and not (c.shape == () and np.isfinite(c) and c >= 0):
             raise ValueError(f"delta: must be a non-negative scalar, got {c}.")
@@ -166,7 +200,7 @@ class LyapunovController(eqx.Module):
             if hasattr(self.V, "constraint_split")
             else None
         )
-        Q_c, lam = fundamental_control(M, Q, A, b, N, self.delta * v, split)
+        Q_c, lam = fundamental_control(M, Q, A, b, N, self.delta * v, split, self.guard)
         if N is not None:
             Q_c = eqx.error_if(
                 Q_c, ~jnp.all(jnp.isfinite(Q_c)), "N(theta) is not SPD (Q_c is not finite)."

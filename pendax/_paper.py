@@ -42,6 +42,7 @@ def paper_case(
     n: int = 10,
     start: str = "equilibrium",
     delta: float | None = None,
+    guard: str = "tikhonov",
     a1: float = 1.0,
     a2: float = 1.0,
     a12: float = 0.5,
@@ -49,7 +50,8 @@ def paper_case(
     """The paper's case `"i"` (θf = π), `"ii"` (5π/4) or `"iii"` (3π) of Sect. 3.2 / 4.2.
 
     `start="equilibrium"` (default) starts at rest in the stable static equilibrium, as the
-    paper says; `start="zero"` at θ = 0 at rest. `delta` overrides the controller's A = 0 guard.
+    paper says; `start="zero"` at θ = 0 at rest. `delta` overrides the controller's A = 0 guard,
+    `guard` picks it (`LyapunovController`: `"tikhonov"` or `"exact"`).
     """
     if case not in PAPER_CASES:
         raise ValueError(f"case: must be one of {sorted(PAPER_CASES)}, got {case!r}.")
@@ -59,7 +61,7 @@ def paper_case(
     dens = PAPER_ACTUAL_DENSITIES if n == 10 else np.resize(PAPER_ACTUAL_DENSITIES, n)
     p_actual = paper_pendulum(n, densities=dens)
     V = QuadraticLyapunov(PAPER_CASES[case], a1=a1, a2=a2, a12=a12, n=n)
-    kw = {} if delta is None else {"delta": delta}
+    kw = {"guard": guard} if delta is None else {"delta": delta, "guard": guard}
     theta0 = static_equilibrium(p) if start == "equilibrium" else jnp.zeros(n)
     return PaperCase(
         name=case,

@@ -55,6 +55,7 @@ def test_nominal_files_and_summary(outdir):
     dev = np.max(np.abs(z["V"] / (z["V"][0] * np.exp(-t)) - 1))
     assert s["max_rel_dev_V_from_exponential"] == pytest.approx(dev, rel=1e-12)
     assert 0.6 <= s["t_min_norm_A_first_2s"] <= 0.7  # the grazing of A = 0 (NOTES.md)
+    assert s["guard"] == "tikhonov" and s["delta"] == 1e-15
 
 
 def test_uncertain_files_and_summary(outdir):
@@ -78,6 +79,7 @@ def test_uncertain_files_and_summary(outdir):
         ["reproduce", "--case", "iv"],
         ["reproduce", "--rtol", "-1"],
         ["reproduce", "--t1", "0"],
+        ["reproduce", "--guard", "clip"],
         ["frobnicate"],
     ],
 )

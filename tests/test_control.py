@@ -548,3 +548,63 @@ def test_numerical_inverse_mass_accepted_as_N():
 def test_default_delta():
     V = px.QuadraticLyapunov(np.zeros(2))
     assert float(px.LyapunovController(V).delta) == 1e-15
+
+
+# --------------------------------------------------------------------------------------------
+# The exact guard: A θ̈ = b to round-off inside the guarded layer, Eq. (36) outside it
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("weighted", (False, True))
+def test_exact_guard_keeps_the_constraint_on_and_near_the_manifold(rng, weighted):
+    n = 4
+    p = random_pendulum(rng, n, damped=True)
+    theta_f, states = _singular_states(rng, n, (1.0, 1.0, 0.5))
+    V = px.QuadraticLyapunov(theta_f, 1.0, 1.0, 0.5)
+    N = _random_spd(rng, n) if weighted else None
+    theta, thd = states["manifold"]
+    u = rng.normal(size=n)
+    u /= np.linalg.norm(u)
+    delta = 1e-12
+    for h in (0.0, 1e-12, 1e-9, 1e-7, 1e-3):
+        x = thd + h * u
+        v = float(V(theta, x))
+        ex = px.LyapunovController(V, N=N, delta=delta, guard="exact").diagnostics(p, theta, x)
+        tk = px.LyapunovController(V, N=N, delta=delta, guard="tikhonov").diagnostics(p, theta, x)
+        M, Q = _MQ(p, theta, x)
+        A, b = (np.asarray(y) for y in px.lyapunov_constraint(V, theta, x))
+        thdd = np.linalg.solve(M, Q + np.asarray(ex.Q_c))
+        # A θ̈ - b, relative to α V (b ~ αV - αV cancels near A = 0)
+        assert abs(A @ thdd - b) <= 1e-10 * v, (h, A @ thdd - b)
+        assert abs(float(ex.residual)) <= 1e-10 * v
+        assert np.all(np.isfinite(np.asarray(ex.Q_c)))
+        k = float(A @ np.linalg.solve(M, A if N is None else np.linalg.solve(N, A)))
+        if 0 < k <= 1e-3 * delta * v:  # deep in the layer: Tikhonov lets the constraint go
+            assert abs(float(tk.residual)) > 1e3 * abs(float(ex.residual)) + 1e-14 * v
+        if k >= 1e6 * delta * v:  # outside it: the minimum-norm force of Eq. (34)
+            np.testing.assert_allclose(np.asarray(ex.Q_c), np.asarray(tk.Q_c), rtol=1e-9)
+
+
+def test_exact_guard_finite_gradients_and_fallbacks(rng):
+    n = 3
+    p = random_pendulum(rng, n, damped=True)
+    theta_f, states = _singular_states(rng, n, (1.0, 1.0, 0.5))
+
+    def f(theta, thetadot, a12):
+        V = px.QuadraticLyapunov(theta_f, 1.0, 1.0, a12)
+        return jnp.sum(px.LyapunovController(V, guard="exact")(p, theta, thetadot) ** 2)
+
+    g = jax.jit(jax.grad(f, argnums=(0, 1, 2)))
+    for theta, thd in states.values():
+        out = g(jnp.asarray(theta), jnp.asarray(thd), jnp.asarray(0.5))
+        assert all(np.all(np.isfinite(np.asarray(x))) for x in out)
+    # a user V has no split: the exact guard falls back to Tikhonov (same force)
+    Vc = px.CustomLyapunov(lambda th, thd: 0.5 * jnp.sum((th - theta_f) ** 2 + thd**2), alpha=1.0)
+    theta, thd = states["near_manifold"]
+    a = px.LyapunovController(Vc, guard="exact")(p, theta, thd)
+    b = px.LyapunovController(Vc, guard="tikhonov")(p, theta, thd)
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(ValueError, match="guard"):
+        px.LyapunovController(px.QuadraticLyapunov(theta_f), guard="clip")
+    with pytest.raises(ValueError, match="guard"):
+        px.fundamental_control(jnp.eye(2), jnp.ones(2), jnp.ones(2), 1.0, guard="clip")
