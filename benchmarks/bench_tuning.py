@@ -40,10 +40,18 @@ def run(quick: bool) -> list[dict]:
         vg = px.value_and_grad(prob, weights, gm)
         t_f = _timed(lambda f=f, z=z: f(z)[0], reps)
         t_vg = _timed(lambda vg=vg, z=z: vg(z)[1], reps)
-        recs.append(record(NAME, f"value-and-gradient / forward, {label}, T = {t1} s", t_vg / t_f, "×",
+        recs.append(record(NAME, f"value-and-gradient / forward, {label}, T = {t1} s, reverse mode, all 6 gains", t_vg / t_f, "×",
                            goal="≤ 5×", goal_met=t_vg / t_f <= 5.0, quick=quick, headline=not uncertain,
                            details=f"forward {t_f * 1e3:.1f} ms, value-and-grad {t_vg * 1e3:.1f} ms (reverse mode, RecursiveCheckpointAdjoint)"))  # fmt: skip
         names = ("a1", "a12") if not uncertain else ("k",)
+        # forward mode (diffrax.ForwardMode): one tangent per tuned gain
+        probf = px.make_problem("i", t1=t1, uncertain=uncertain, mode="forward")
+        vgf = px.value_and_grad(probf, weights, gm, names=names)
+        t_vgf = _timed(lambda vgf=vgf, z=z: vgf(z)[1], reps)
+        recs.append(record(NAME, f"value-and-gradient / forward, {label}, forward mode, {len(names)} gain(s) {', '.join(names)}",
+                           t_vgf / t_f, "×", goal="≤ 5×", goal_met=t_vgf / t_f <= 5.0, quick=quick,
+                           headline=not uncertain,
+                           details=f"forward {t_f * 1e3:.1f} ms, value-and-grad {t_vgf * 1e3:.1f} ms (jacfwd, diffrax.ForwardMode)"))  # fmt: skip
         t0 = time.perf_counter()
         res = px.tune(prob, weights, names=names, steps=3, progress=False)
         per_it = (time.perf_counter() - t0) / max(len(res.history), 1)
