@@ -14,6 +14,7 @@ import os
 import platform
 import re
 import statistics
+import subprocess
 import sys
 import time
 from collections.abc import Callable
@@ -89,6 +90,12 @@ def versions() -> dict:
             out[mod] = getattr(importlib.import_module(mod), "__version__", "?")
         except Exception:  # noqa: BLE001 - absent is a fact to record
             out[mod] = None
+    try:  # the commit measured (benchmarks run from a checkout)
+        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=HERE, capture_output=True,
+                             text=True, timeout=10).stdout.strip()  # fmt: skip
+        out["pendax"] = f"{out['pendax']} ({rev})" if rev else out["pendax"]
+    except Exception:  # noqa: BLE001
+        pass
     try:
         importlib.import_module("scikits.odes")
         from importlib.metadata import version

@@ -6,8 +6,14 @@ beta/eps = 1e9 are beyond float32. It also turns off JAX's asynchronous CPU disp
 """
 
 import os
+from importlib.metadata import PackageNotFoundError, version
 
 import jax
+
+try:
+    __version__ = version("pendax")
+except PackageNotFoundError:  # a source tree that was not installed
+    __version__ = "0.1.0+unknown"
 
 jax.config.update("jax_enable_x64", True)
 # JAX's asynchronous CPU dispatch can leave a process waiting forever on a result that is never
