@@ -21,17 +21,19 @@ TRIG_FLOPS = 20  # flop-equivalents charged per sin/cos (a common convention; st
 
 def forward_dynamics_flops(n: int) -> dict:
     """Operation count of pendax.forward_dynamics as implemented (full n×n pair terms, not
-    exploiting symmetry):
+    exploiting symmetry; the angle differences by the addition theorems, `_pair_terms`):
 
-    - M (Eqs. 4–5): θ_ij = θ_i − θ_j (n²), θ_ij − ψ_j (n²), m_j b_j·cos (n²), m̄_j·cos (n²),
-      sum (n²), l_i l_j outer (n²), product (n²): 7n² flops + 2n² cos
-    - S (Eq. 7): the same again with sin: 7n² flops + 2n² sin
+    - shared by M and S: cos θ, sin θ, cos ψ, sin ψ (4n trig); cos θ_ij = c_i c_j + s_i s_j and
+      sin θ_ij = s_i c_j − c_i s_j: 6n²
+    - M (Eqs. 4–5): u_j = m_j b_j cos ψ_j + m̄_j, w_j = m_j b_j sin ψ_j (≈ 4n); cos θ_ij u_j +
+      sin θ_ij w_j (3n²); × l_i l_j (2n²); symmetric assembly and diagonal (n² + ≈ 5n): 6n²
+    - S (Eq. 7): sin θ_ij u_j − cos θ_ij w_j (3n²), × l_i l_j (n²), skew assembly (n²): 5n²
     - S[θ̇]²: n squares + 2n² (mat-vec)
-    - damping C θ̇ + D(θ̇) (Eqs. 24–27): ≈ 8n; gravity F (Eq. 8): 2n sin + ≈ 7n; Q + τ: 3n
+    - damping C θ̇ + D(θ̇) (Eqs. 24–27): ≈ 8n; gravity F (Eq. 8): n sin + ≈ 7n; Q + τ: 3n
     - Cholesky of M: n³/3 + n sqrt; the two triangular solves: 2n²
     """
-    arith = 7 * n * n + 7 * n * n + 2 * n * n + n + 8 * n + 7 * n + 3 * n + n**3 / 3 + 2 * n * n
-    trig = 4 * n * n + 2 * n
+    arith = 6 * n * n + 6 * n * n + 5 * n * n + 2 * n * n + 2 * n * n + n**3 / 3 + 28 * n
+    trig = 5 * n
     return dict(
         arith=int(round(arith)),
         trig=trig,

@@ -41,13 +41,21 @@ def _mbar(m: Array) -> Array:
     return jnp.cumsum(m[::-1])[::-1] - m
 
 
-def _pair_terms(p: Pendulum, theta: Array, trig) -> Array:
-    r"""$K_{ij} = l_i l_j [m_j b_j\,\mathrm{trig}(\theta_{ij} - \psi_j) + \bar m_j\,\mathrm{trig}\,\theta_{ij}]$."""
-    th_ij = theta[:, None] - theta[None, :]
-    mb = (p.m * p.b)[None, :]
-    return jnp.outer(p.l, p.l) * (
-        mb * trig(th_ij - p.psi[None, :]) + _mbar(p.m)[None, :] * trig(th_ij)
-    )
+def _pair_terms(p: Pendulum, theta: Array, kind: str) -> Array:
+    r"""$K_{ij} = l_i l_j [m_j b_j\,\mathrm{trig}(\theta_{ij} - \psi_j) + \bar m_j\,\mathrm{trig}\,\theta_{ij}]$,
+    trig = cos (`kind="cos"`) or sin.
+
+    By the angle-difference identities from $\cos\theta_i, \sin\theta_i$ alone: $2n$
+    transcendentals instead of $4n^2$ (they were ~80 % of a forward-dynamics evaluation).
+    """
+    c, s = jnp.cos(theta), jnp.sin(theta)
+    cos_ij = jnp.outer(c, c) + jnp.outer(s, s)
+    sin_ij = jnp.outer(s, c) - jnp.outer(c, s)
+    mb = p.m * p.b
+    u = (mb * jnp.cos(p.psi) + _mbar(p.m))[None, :]
+    w = (mb * jnp.sin(p.psi))[None, :]
+    trig = cos_ij * u + sin_ij * w if kind == "cos" else sin_ij * u - cos_ij * w
+    return jnp.outer(p.l, p.l) * trig
 
 
 @jax.jit
@@ -58,7 +66,7 @@ def mass_matrix(p: Pendulum, theta: Float[ArrayLike, " n"]) -> Float[Array, "n n
     $m_{ij} = l_i l_j[m_j b_j\cos(\theta_{ij} - \psi_j) + \bar m_j\cos\theta_{ij}]$ for $i<j$.
     """
     theta = jnp.asarray(theta, dtype=jnp.float64)
-    k = _pair_terms(p, theta, jnp.cos)
+    k = _pair_terms(p, theta, "cos")
     upper = jnp.triu(k, 1)
     diag = p.J + p.l**2 * (p.m * p.b**2 + _mbar(p.m))
     return upper + upper.T + jnp.diag(diag)
@@ -72,7 +80,7 @@ def coriolis_matrix(p: Pendulum, theta: Float[ArrayLike, " n"]) -> Float[Array, 
     $s_{ji} = -s_{ij}$.
     """
     theta = jnp.asarray(theta, dtype=jnp.float64)
-    upper = jnp.triu(_pair_terms(p, theta, jnp.sin), 1)
+    upper = jnp.triu(_pair_terms(p, theta, "sin"), 1)
     return upper - upper.T
 
 
