@@ -32,13 +32,14 @@ they are exact to the solver's tolerance. The smooth max/min use the saved grid
 
 **Gradients** go through the solver's internal numerics ("discretise then optimise"; the
 step-size choice is not differentiated, as in diffrax). The default reverse mode uses
-`diffrax.RecursiveCheckpointAdjoint`: it stores a logarithmic number of checkpoints of the
-step loop (bounded by `max_steps`) and recomputes the rest, so memory stays small over
-thousands of stiff steps, and it works with any diffrax solver, the Rosenbrock ones included
-(`BacksolveAdjoint` would integrate an adjoint ODE backwards through the stiff, nearly
-singular closed loop, which is both inexact and unstable here). `mode="forward"` uses
-`diffrax.ForwardMode` and `jax.jacfwd`: one tangent per tuned gain, cheaper for a handful of
-gains and no checkpointing at all.
+`diffrax.RecursiveCheckpointAdjoint`: for one system it keeps one checkpoint per step (up to
+4,096, a few kB each; `checkpoints=`), so the backward pass recomputes each step once; for a
+batch, a logarithmic number (diffrax's default), so memory stays small over many samples. It
+works with any diffrax solver, the Rosenbrock ones included (`BacksolveAdjoint` would
+integrate an adjoint ODE backwards through the stiff, nearly singular closed loop, which is
+both inexact and unstable here). `mode="forward"` uses `diffrax.ForwardMode` and
+`jax.jacfwd`: one tangent per tuned gain, cheaper for a handful of gains and no
+checkpointing at all.
 """
 
 from __future__ import annotations
@@ -267,7 +268,8 @@ class TuningProblem(eqx.Module):
     `p_actual` (uncertain only; a batch of pendulums with a leading axis for robust tuning,
     see `sample_actual_pendulums`), the start `theta0` at rest, the target `theta_f`, the
     horizon `t1`, the save grid `ts`, the A = 0 guard `delta`, tolerances, `max_steps`,
-    the first step `dt0`, the gradient `mode` ("reverse" or "forward")."""
+    the first step `dt0`, the gradient `mode` ("reverse" or "forward") and, for reverse mode,
+    the number of step-loop `checkpoints` (None: diffrax's logarithmic default)."""
 
     p: Pendulum
     p_actual: Pendulum | None
@@ -285,6 +287,7 @@ class TuningProblem(eqx.Module):
     mode: str = eqx.field(static=True)
     kappa_peak: float = eqx.field(static=True)
     kappa_singular: float = eqx.field(static=True)
+    checkpoints: int | None = eqx.field(static=True, default=None)
 
 
 def sample_actual_pendulums(
@@ -319,13 +322,16 @@ def make_problem(
     mode: str = "reverse",
     kappa_peak: float = 1.0,
     kappa_singular: float = 50.0,
+    checkpoints: int | None | str = "auto",
 ) -> TuningProblem:
     """A `TuningProblem` for the paper's case `case` with `n` bodies over [0, `t1`].
 
     `uncertain=True` solves the coupled nominal + actual system (Eqs. 46–47) with the paper's
     actual densities, or `p_actual`, or (`samples > 0`) a batch of `samples` random ones
     (`sample_actual_pendulums`, robust tuning: the objective is the batch mean). Defaults:
-    the paper's tolerances (rtol 1e-7; atol 1e-9 nominal, 1e-10 uncertain).
+    the paper's tolerances (rtol 1e-7; atol 1e-9 nominal, 1e-10 uncertain). `checkpoints`
+    (reverse mode): `"auto"` (one per step up to 4,096 for a single system, diffrax's
+    logarithmic default for a batch), an integer, or None (diffrax's default).
     """
     if mode not in ("reverse", "forward"):
         raise ValueError(f"mode: must be 'reverse' or 'forward', got {mode!r}.")
@@ -358,7 +364,25 @@ def make_problem(
         mode=mode,
         kappa_peak=float(kappa_peak),
         kappa_singular=float(kappa_singular),
+        checkpoints=_checkpoints(checkpoints, batched, max_steps),
     )
+
+
+def _checkpoints(checkpoints, batched: bool, max_steps: int) -> int | None:
+    """ "auto": one checkpoint per step up to 4,096 for a single system (a few kB each: the
+    backward pass then recomputes every step once instead of O(log n) times), diffrax's
+    logarithmic default for a batch (memory × samples)."""
+    if checkpoints == "auto":
+        return None if batched else min(int(max_steps), 4096)
+    ok = checkpoints is None or (
+        isinstance(checkpoints, (int, np.integer)) and not isinstance(checkpoints, bool)
+        and checkpoints >= 1
+    )  # fmt: skip
+    if not ok:
+        raise ValueError(
+            f"checkpoints: must be a positive integer, None or 'auto', got {checkpoints!r}."
+        )
+    return None if checkpoints is None else int(checkpoints)
 
 
 def controllers(gains: Mapping[str, Array], problem: TuningProblem):
@@ -416,8 +440,10 @@ class Trajectory(eqx.Module):
     ok: Array
 
 
-def _adjoint(mode):
-    return diffrax.ForwardMode() if mode == "forward" else diffrax.RecursiveCheckpointAdjoint()
+def _adjoint(problem: TuningProblem):
+    if problem.mode == "forward":
+        return diffrax.ForwardMode()
+    return diffrax.RecursiveCheckpointAdjoint(checkpoints=problem.checkpoints)
 
 
 def _solve_one(gains, problem: TuningProblem, p_actual) -> Trajectory:
@@ -439,7 +465,7 @@ def _solve_one(gains, problem: TuningProblem, p_actual) -> Trajectory:
         y0,
         saveat=diffrax.SaveAt(ts=problem.ts),
         stepsize_controller=diffrax.PIDController(rtol=problem.rtol, atol=problem.atol),
-        adjoint=_adjoint(problem.mode),
+        adjoint=_adjoint(problem),
         max_steps=problem.max_steps,
         throw=False,
     )

@@ -208,3 +208,14 @@ def test_bad_arguments():
         tu.tune(prob, {"nope": 1.0}, progress=False)
     with pytest.raises(ValueError, match="alpha"):
         tu.tune(prob, {"effort": 1.0}, names=("alpha",), progress=False)
+
+
+def test_checkpoints_option():
+    assert tu.make_problem("i", N, T).checkpoints == 4096
+    assert tu.make_problem("i", N, T, max_steps=500).checkpoints == 500
+    assert tu.make_problem("i", N, T, uncertain=True, samples=2).checkpoints is None
+    assert tu.make_problem("i", N, T, checkpoints=None).checkpoints is None
+    assert tu.make_problem("i", N, T, checkpoints=64).checkpoints == 64
+    for bad in (0, -3, 2.5, "all"):
+        with pytest.raises(ValueError, match="checkpoints"):
+            tu.make_problem("i", N, T, checkpoints=bad)
