@@ -20,7 +20,7 @@ def run(quick: bool) -> list[dict]:
     configs = [(1e-12, 1e-7, 1e-9, tk), (1e-15, 1e-7, 1e-9, tk), (1e-15, 1e-7, 1e-9, ex)] if quick else [
         (1e-12, 1e-7, 1e-9, tk), (1e-14, 1e-7, 1e-9, tk), (1e-15, 1e-7, 1e-9, tk), (1e-16, 1e-7, 1e-9, tk),
         (1e-18, 1e-7, 1e-9, tk), (1e-16, 1e-8, 1e-12, tk), (1e-18, 1e-8, 1e-12, tk),
-        (1e-15, 1e-7, 1e-9, ex), (1e-18, 1e-8, 1e-12, ex),
+        (1e-15, 1e-7, 1e-9, ex), (1e-16, 1e-8, 1e-12, ex), (1e-18, 1e-8, 1e-12, ex),
     ]  # fmt: skip
     recs = []
     for name in cases:

@@ -325,7 +325,7 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--out", default="results/sweep")
     w.add_argument("--t1", type=_positive, default=25.0)
     w.add_argument("--halfwidth", type=_positive, default=150.0, help="density ± (kg/m^3)")
-    w.add_argument("--chunk", type=int, default=16, help="samples per device per chunk")
+    w.add_argument("--chunk", type=int, default=64, help="samples per device per chunk")
     w.add_argument("--no-figures", action="store_true")
     w.add_argument("--no-progress", action="store_true")
     w.set_defaults(func=_sweep)

@@ -27,11 +27,12 @@ so $A\ddot\theta = b$ holds to round-off everywhere (up to $\sigma h$ when $\alp
 and V(t) follows $V_0 e^{-\alpha t}$ to the integration error, independent of $\delta$; outside
 the layer ($\sigma \approx 0$) $Q^C$ is the minimum-norm force of Eq. (34). `guard="tikhonov"`
 (the default) keeps the plain regularisation; a user V (no split) and several constraint rows
-always use it. Measured (`benchmarks/bench_singular.py`): with rtol 1e-8 / atol 1e-12 and
-$\delta = 10^{-18}$ the exact guard gives max $|A\ddot\theta - b|/(\alpha V) \le 1.2\cdot10^{-10}$
-and V within 1.4e-7 of $V_0e^{-t}$ over 25 s in all three cases (Tikhonov: up to 3e-5 and 1.5e-5),
-but it needs 7–25× more steps, can stall at the paper's tolerances (case iii) and its
-trajectories are much rougher to differentiate, hence not the default.
+always use it. Measured (`benchmarks/bench_singular.py`, rtol 1e-8 / atol 1e-12, $\delta =
+10^{-16}$, 25 s): max $|A\ddot\theta - b|/(\alpha V) \le 10^{-13}$ and V within 6e-8 of
+$V_0e^{-t}$ in all three cases (Tikhonov at $\delta = 10^{-18}$: 3e-7 and 9e-6), with the same
+torque peaks; but its step count is erratic (1,045 to 47,889 steps depending on the case and
+$\delta$; the hand-over and the minimum-norm part balance stiffly inside the layer) and
+gradients through it blow up, hence not the default.
 """
 
 from __future__ import annotations

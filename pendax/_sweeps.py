@@ -17,7 +17,8 @@ accepted step of the error solve.
 **Scale-out.** Samples run in fixed-size chunks (bounded memory for any count), each chunk
 `vmap`ped and sharded over all local devices with `jax.shard_map` (each device runs its own
 adaptive loop), and across processes with `jax.distributed` (chunks dealt round-robin, results
-all-gathered). A sample's numbers do not depend on the chunk, device or process it ran on.
+all-gathered). A sample's numbers do not depend on the chunk, device or process it ran on
+(to a few ulp across device counts).
 """
 
 from __future__ import annotations
@@ -360,7 +361,7 @@ def sweep_pendulums(
     atol: float = 1e-14,
     nominal_rtol: float = 1e-10,
     nominal_atol: float = 1e-12,
-    chunk_size: int = 16,
+    chunk_size: int = 64,
     max_steps: int = 20_000,
     devices: list | None = None,
     batching: str = "vmap",
@@ -372,7 +373,8 @@ def sweep_pendulums(
 
     Each chunk holds `chunk_size` samples *per device* (the last chunk is padded by repeating
     its last sample): every device always runs a `vmap` of `chunk_size` lanes, so a sample's
-    numbers are bit-for-bit the same on 1 or many devices and processes. Chunks are sharded
+    draws, flags and step counts are bit-for-bit the same on 1 or many devices and processes,
+    and its numbers agree to a few ulp (the programs are compiled apart). Chunks are sharded
     over `devices` (default: all local devices) with `jax.shard_map`; under `jax.distributed`
     each process runs every `process_count`-th chunk and the results are all-gathered.
     Memory is bounded by the chunk, whatever the sample count. Failures (`throw=False` per

@@ -88,3 +88,24 @@ def test_bad_arguments_exit_nonzero(argv, capsys):
         main(argv)
     assert exc.value.code != 0
     assert "error" in capsys.readouterr().err
+
+
+def test_sweep_writes_the_report(tmp_path):
+    out = tmp_path / "sweep"
+    argv = ["sweep", "--samples", "5", "--chunk", "3", "--t1", "1.0", "--out", str(out),
+            "--no-progress"]  # fmt: skip
+    assert main(argv) == 0
+    for f in ("sweep.npz", "summary.json", "histograms.png", "worst_sample_tracking.png"):
+        assert (out / f).is_file() and (out / f).stat().st_size > 0, f
+    s = json.loads((out / "summary.json").read_text())
+    for k in ("samples", "succeeded", "failed", "within_bounds_fraction", "max_abs_e_quantiles",
+              "max_abs_edot_quantiles", "worst_sample", "beta_required_max", "wall_time_s",
+              "samples_per_second", "devices"):  # fmt: skip
+        assert k in s, k
+    z = np.load(out / "sweep.npz")
+    assert s["samples"] == 5 and s["succeeded"] == int(z["success"].sum()) == 5
+    assert z["param_density"].shape == (5, 10)
+    assert np.all(np.abs(z["param_density"] - 7850.0) <= 150.0)
+    score = np.maximum(z["max_abs_e"] / s["bound_e"], z["max_abs_edot"] / s["bound_edot"])
+    assert s["worst_sample"]["index"] == int(np.argmax(score))
+    assert main(["sweep", "--samples", "0", "--out", str(out)]) != 0

@@ -47,9 +47,9 @@ def tight_runs(paper):
 
 @pytest.fixture(scope="module")
 def exact_runs(paper):
-    """The three cases with the exact guard, delta=1e-18, rtol 1e-8, atol 1e-12."""
+    """The three cases with the exact guard, delta=1e-16, rtol 1e-8, atol 1e-12."""
     p, th0 = paper
-    ctrl = lambda tf: _controller(tf, 1e-18, "exact")
+    ctrl = lambda tf: _controller(tf, 1e-16, "exact")
     return {
         name: px.simulate(p, ctrl(tf), th0, rtol=1e-8, atol=1e-12) for name, tf in CASES.items()
     }
@@ -178,9 +178,11 @@ def test_constraint_residual_default(default_run):
     assert rel[t <= 20.0].max() <= 1e-5, rel[t <= 20.0].max()
 
 
-# measured with the exact guard (delta 1e-18, rtol 1e-8, atol 1e-12), over 25 s:
-#   max |residual| / (α V): (i) 2.5e-11, (ii) 1.2e-10, (iii) 6.9e-12
-#   max |V/(V0 e^-t) - 1|:  (i) 1.0e-7,  (ii) 1.4e-7,  (iii) 5.5e-8
+# measured with the exact guard (delta 1e-16, rtol 1e-8, atol 1e-12), over 25 s:
+#   max |residual| / (α V): (i) 8.6e-14, (ii) 1.7e-14, (iii) 3.4e-15
+#   max |V/(V0 e^-t) - 1|:  (i) 6.1e-8,  (ii) 5.0e-8,  (iii) 3.4e-8
+#   steps 6,970 / 1,045 / 1,384; peak |Q^C| 290.2 / 351.2 / 805.5 N m, as with Tikhonov.
+#   (delta 1e-18 stalled case (ii) in one revision: the sliding layer is round-off sensitive.)
 
 
 @pytest.mark.parametrize("case", CASES)

@@ -137,9 +137,15 @@ def test_results_do_not_depend_on_devices_or_processes(tmp_path):
         assert pr.returncode == 0, err[-2000:]
     a, b, c = (np.load(f) for f in (one, two_dev, two_proc))
     assert int(a["devices"]) == 1 and int(b["devices"]) == 2 and int(c["processes"]) == 2
-    for k in (*KEYS, "success", "p_density"):
+    # the draws and flags are bit-identical; the numbers agree to a few ulp (measured: one value
+    # of 70 differs, by 1 ulp, between the single-device and the 2-device SPMD program, which
+    # XLA compiles and fuses separately)
+    for k in ("success", "within_bounds", "p_density", "steps"):
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
         np.testing.assert_array_equal(a[k], c[k], err_msg=k)
+    for k in KEYS:
+        np.testing.assert_allclose(a[k], b[k], rtol=1e-12, atol=0, err_msg=k)
+        np.testing.assert_allclose(a[k], c[k], rtol=1e-12, atol=0, err_msg=k)
 
 
 def test_bad_input(small):
