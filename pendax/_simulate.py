@@ -217,6 +217,7 @@ def simulate(
     dt_save: float = 0.01,
     dt0: float | None = 1e-4,
     max_steps: int = 200_000,
+    dtmax: float | None = 0.2,
     save_steps: bool = False,
     throw: bool = True,
     progress: bool = False,
@@ -227,12 +228,19 @@ def simulate(
     PID controller; any diffrax solver and step-size controller may be given). Saved at `ts`
     (default every `dt_save` = 0.01 s). A failed solve raises `SimulationError` with diffrax's
     reason and a hint (`throw=False` returns the result with `success=False`).
+
+    `dtmax` (default 0.2 s; None: unbounded) caps the step of the default step-size controller:
+    while the loop slides along A = 0 the error estimate allows steps of 0.7 s, and one of them
+    can jump over the exit from the guarded layer (case iii: V off by 1.7e-2 after one such
+    step at t ≈ 17.6 s; with the cap 8e-6, at +30 % steps on case i, fewer on case iii).
     """
     _check_tolerances(rtol, atol, t1)
     theta0 = _state_vector("theta0", theta0, p.n)
     thetadot0 = _state_vector("thetadot0", thetadot0, p.n, jnp.zeros(p.n))
     solver = Rodas5P() if solver is None else solver
-    ss = stepsize_controller or diffrax.PIDController(rtol=rtol, atol=atol)
+    if dtmax is not None and not (np.isfinite(dtmax) and dtmax > 0):
+        raise ValueError(f"dtmax: must be positive (or None), got {dtmax}.")
+    ss = stepsize_controller or diffrax.PIDController(rtol=rtol, atol=atol, dtmax=dtmax)
     ts = jnp.asarray(_default_ts(t1, dt_save) if ts is None else ts, dtype=jnp.float64)
     sol, wall = _timed_solve(
         (NominalVectorField(p, controller), solver, ss, (theta0, thetadot0), t1, ts, dt0,
