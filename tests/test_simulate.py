@@ -121,11 +121,11 @@ def test_static_equilibrium_is_stable(paper, rng):
 # The three paper cases, 25 s: V(t) = V0 exp(-t)
 # --------------------------------------------------------------------------------------------
 
-# measured here (Tikhonov guard, delta 1e-18, rtol 1e-8, atol 1e-12): max |V/(V0 e^-t) - 1|
-#   over 25 s (i) 1.5e-5 (at t = 24.8 s, V ~ 1e-11 V0: the tail is tolerance-bound and varies
-#   with round-off; earlier revisions gave 3.7e-7), (ii) 1.1e-6, (iii) 1.1e-6; over t <= 20 s
-#   2.1e-7, 6.9e-7, 9.8e-7. The 1e-5 over the whole 25 s is carried by the exact guard
-#   (test_exact_guard_constraint_and_decay); benchmarks/bench_singular.py has the delta table.
+# measured here (Tikhonov guard, delta 1e-18, rtol 1e-8, atol 1e-12, dtmax 0.2 s): max
+#   |V/(V0 e^-t) - 1| over 25 s (i) 3.3e-7, (ii) 1.2e-6, (iii) 2.3e-7; over t <= 20 s 2.0e-7,
+#   6.8e-7, 1.5e-7. (Before the dtmax cap one 0.7 s step in a sliding phase could jump over the
+#   exit from the layer: up to 1.5e-5 here, 1.7e-2 for case iii at the paper's tolerances.)
+#   benchmarks/bench_singular.py has the delta table.
 
 
 @pytest.mark.parametrize("case", CASES)
@@ -135,8 +135,7 @@ def test_paper_case_lyapunov_decay(tight_runs, case):
     t, dev = _v_deviation(res)
     assert t[-1] == 25.0
     assert np.all(np.isfinite(np.asarray(res.theta)))
-    assert dev[t <= 20.0].max() <= 1e-5, dev[t <= 20.0].max()
-    assert dev.max() <= 1e-4, dev.max()
+    assert dev.max() <= 1e-5, dev.max()
     # convergence to the target (V(25) = V0 e^-25)
     err = np.max(np.abs(np.asarray(res.theta[-1]) - CASES[case]))
     assert err < 1e-3, err
@@ -146,7 +145,7 @@ def test_default_settings_case_i(default_run):
     res = default_run
     assert res.success
     t, dev = _v_deviation(res)
-    # measured: 2.8e-5 to 3.4e-5 over 25 s (varies with the package revision); final error 1.9e-5 rad
+    # measured: 1.3e-5 over 25 s (3.3e-5 before the dtmax cap); final error ~2e-5 rad
     assert dev.max() <= 1e-4, dev.max()
     err = np.max(np.abs(np.asarray(res.theta[-1]) - np.pi))
     assert err < 1e-3, err
@@ -157,18 +156,18 @@ def test_default_settings_case_i(default_run):
 # --------------------------------------------------------------------------------------------
 
 
-# measured max |residual| / (α V), Tikhonov guard: tight runs over 25 s (i) 1.6e-7, (ii) 3.6e-7,
-# (iii) 2.8e-5 (t = 24.9 s, V ~ 1e-11 V0), over t <= 20 s at most 2e-7; default run (i) 2.2e-6
-# (25 s), 9.3e-7 (t <= 20 s). The maxima sit in the guarded layer |A|^2 ~ delta V: Tikhonov
-# weakens the constraint there by design. The bounds below are about the measured values × 10;
-# the exact guard (test_exact_guard_constraint_and_decay) keeps A θ̈ = b to 1e-8.
+# measured max |residual| / (α V), Tikhonov guard: tight runs over 25 s (i) 8.1e-8, (ii) 2.3e-7,
+# (iii) 3.2e-8, over t <= 20 s at most 1e-7; default run (i) ~2e-6. The maxima sit in the
+# guarded layer |A|^2 ~ delta V: Tikhonov weakens the constraint there by design. The bounds
+# below are about the measured values × 10 or more; the exact guard
+# (test_exact_guard_constraint_and_decay) keeps A θ̈ = b to 1e-8.
 @pytest.mark.parametrize("case", CASES)
 def test_constraint_residual_tight(tight_runs, case):
     res = tight_runs[case]
     t = np.asarray(res.t)
     rel = np.abs(np.asarray(res.residual)) / np.asarray(res.V)  # α = 1
-    assert rel.max() <= 3e-4, rel.max()
-    assert rel[t <= 20.0].max() <= 1e-5, rel[t <= 20.0].max()
+    assert rel.max() <= 1e-5, rel.max()
+    assert rel[t <= 20.0].max() <= 3e-6, rel[t <= 20.0].max()
 
 
 def test_constraint_residual_default(default_run):
@@ -178,11 +177,10 @@ def test_constraint_residual_default(default_run):
     assert rel[t <= 20.0].max() <= 1e-5, rel[t <= 20.0].max()
 
 
-# measured with the exact guard (delta 1e-16, rtol 1e-8, atol 1e-12), over 25 s:
-#   max |residual| / (α V): (i) 8.6e-14, (ii) 1.7e-14, (iii) 3.4e-15
-#   max |V/(V0 e^-t) - 1|:  (i) 6.1e-8,  (ii) 5.0e-8,  (iii) 3.4e-8
-#   steps 6,970 / 1,045 / 1,384; peak |Q^C| 290.2 / 351.2 / 805.5 N m, as with Tikhonov.
-#   (delta 1e-18 stalled case (ii) in one revision: the sliding layer is round-off sensitive.)
+# measured with the exact guard (delta 1e-16, rtol 1e-8, atol 1e-12, dtmax 0.2 s), over 25 s:
+#   max |residual| / (α V): (i) 8.8e-14, (ii) 2.0e-14, (iii) 4.2e-15
+#   max |V/(V0 e^-t) - 1|:  (i) 3.9e-9,  (ii) 3.4e-9,  (iii) 6.9e-9
+#   steps 3,268 / 1,038 / 1,414; peak |Q^C| 290 / 351 / 806 N m, as with Tikhonov.
 
 
 @pytest.mark.parametrize("case", CASES)
@@ -293,7 +291,7 @@ def test_simulate_bad_input(paper):
     for kw, name in (
         (dict(rtol=0.0), "rtol"), (dict(rtol=-1e-7), "rtol"), (dict(atol=0.0), "atol"),
         (dict(atol=-1.0), "atol"), (dict(t1=0.0), "t1"), (dict(t1=-1.0), "t1"),
-        (dict(rtol=np.nan), "rtol"),
+        (dict(rtol=np.nan), "rtol"), (dict(dtmax=0.0), "dtmax"), (dict(dtmax=-0.1), "dtmax"),
     ):  # fmt: skip
         with pytest.raises(ValueError, match=name):
             px.simulate(p, c, th0, **kw)
