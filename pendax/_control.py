@@ -27,12 +27,12 @@ so $A\ddot\theta = b$ holds to round-off everywhere (up to $\sigma h$ when $\alp
 and V(t) follows $V_0 e^{-\alpha t}$ to the integration error, independent of $\delta$; outside
 the layer ($\sigma \approx 0$) $Q^C$ is the minimum-norm force of Eq. (34). `guard="tikhonov"`
 (the default) keeps the plain regularisation; a user V (no split) and several constraint rows
-always use it. Measured (`benchmarks/bench_singular.py`, rtol 1e-8 / atol 1e-12, $\delta =
-10^{-16}$, 25 s): max $|A\ddot\theta - b|/(\alpha V) \le 10^{-13}$ and V within 6e-8 of
-$V_0e^{-t}$ in all three cases (Tikhonov at $\delta = 10^{-18}$: 3e-7 and 9e-6), with the same
-torque peaks; but its step count is erratic (1,045 to 47,889 steps depending on the case and
-$\delta$; the hand-over and the minimum-norm part balance stiffly inside the layer) and
-gradients through it blow up, hence not the default.
+always use it. Measured (`benchmarks/bench_singular.py`, 25 s): max
+$|A\ddot\theta - b|/(\alpha V) \le 10^{-10}$ in all three cases, V within 1.1e-5 of $V_0e^{-t}$
+at the paper's tolerances ($\delta = 10^{-15}$) and within 7e-9 at rtol 1e-8 / atol 1e-12
+($\delta = 10^{-16}$), with the same torque peaks as Tikhonov; but its step count is erratic
+(1,038 to 19,045 steps depending on the case and $\delta$; the hand-over and the minimum-norm
+part balance stiffly inside the layer) and gradients through it blow up, hence not the default.
 """
 
 from __future__ import annotations
