@@ -11,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ._control import GUARDS
+
 
 def _summary_nominal(case, res, res_timed, compile_s, args, solver_name, a2):
     t = np.asarray(res.t)
@@ -305,7 +307,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--delta", type=_nonneg, default=None, help="A = 0 guard of the controller")
     r.add_argument(
         "--guard",
-        choices=("tikhonov", "exact"),
+        choices=GUARDS,
         default="tikhonov",
         help="how the A = 0 layer is treated: Tikhonov (default) or exact (A θ̈ = b kept to "
         "round-off; more steps)",

@@ -56,6 +56,14 @@ __all__ = [
 ]
 
 
+GUARDS = ("tikhonov", "exact")  # the treatments of the A = 0 layer (module docstring)
+
+
+def _check_guard(guard: str) -> None:
+    if guard not in GUARDS:
+        raise ValueError(f"guard: must be one of {GUARDS}, got {guard!r}.")
+
+
 def _safe_ratio(num: Array, den: Array) -> Array:
     """`num / den`, and 0 where `den == 0`, with finite gradients (the double-`where` trick)."""
     ok = den > 0
@@ -87,8 +95,7 @@ def fundamental_control(
     **Returns:** `(Q_c, lam)`, the force and the multipliers $\lambda = K^+ r$ (so
     $Q^C = Y\lambda$).
     """
-    if guard not in ("exact", "tikhonov"):
-        raise ValueError(f"guard: must be 'exact' or 'tikhonov', got {guard!r}.")
+    _check_guard(guard)
     A = jnp.atleast_2d(A)
     b = jnp.atleast_1d(b)
     rhs = jnp.concatenate([Q[:, None], A.T], axis=1)
@@ -159,8 +166,7 @@ class LyapunovController(eqx.Module):
     def __check_init__(self):
         if not isinstance(self.V, AbstractLyapunov):
             raise ValueError("V: must be an AbstractLyapunov (e.g. QuadraticLyapunov).")
-        if self.guard not in ("exact", "tikhonov"):
-            raise ValueError(f"guard: must be 'exact' or 'tikhonov', got {self.guard!r}.")
+        _check_guard(self.guard)
         c = _concrete(self.delta)
         if c is not None and not (c.shape == () and np.isfinite(c) and c >= 0):
             raise ValueError(f"delta: must be a non-negative scalar, got {c}.")

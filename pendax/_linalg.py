@@ -1,4 +1,4 @@
-r"""Small dense linear algebra in plain XLA operations (no LAPACK custom calls).
+r"""Small dense linear algebra: plain-XLA loops for batched matrices, LAPACK for single ones.
 
 jaxlib 0.10's CPU LAPACK kernels (`potrf`, `getrf`, `trsm`, `syevd`) split a *batch* of
 matrices over XLA's intra-op thread pool and block until it is done; two such batched calls

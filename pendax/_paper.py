@@ -61,7 +61,7 @@ def paper_case(
     dens = PAPER_ACTUAL_DENSITIES if n == 10 else np.resize(PAPER_ACTUAL_DENSITIES, n)
     p_actual = paper_pendulum(n, densities=dens)
     V = QuadraticLyapunov(PAPER_CASES[case], a1=a1, a2=a2, a12=a12, n=n)
-    kw = {"guard": guard} if delta is None else {"delta": delta, "guard": guard}
+    kw = {"guard": guard} | ({} if delta is None else {"delta": delta})
     theta0 = static_equilibrium(p) if start == "equilibrium" else jnp.zeros(n)
     return PaperCase(
         name=case,
