@@ -35,6 +35,18 @@ def _v_deviation(res):
     return t, np.abs(V / (V[0] * np.exp(-t)) - 1.0)
 
 
+def _assert_full_run_decays(res, case):
+    """The run reached 25 s, finite, with V within 1e-5 of V0 e^-t and θ(25) at the target."""
+    assert res.success
+    t, dev = _v_deviation(res)
+    assert t[-1] == 25.0
+    assert np.all(np.isfinite(np.asarray(res.theta)))
+    assert dev.max() <= 1e-5, dev.max()
+    # convergence to the target (V(25) = V0 e^-25)
+    err = np.max(np.abs(np.asarray(res.theta[-1]) - CASES[case]))
+    assert err < 1e-3, err
+
+
 @pytest.fixture(scope="module")
 def tight_runs(paper):
     """The three cases with delta=1e-18, rtol 1e-8, atol 1e-12 (one compilation)."""
@@ -130,15 +142,7 @@ def test_static_equilibrium_is_stable(paper, rng):
 
 @pytest.mark.parametrize("case", CASES)
 def test_paper_case_lyapunov_decay(tight_runs, case):
-    res = tight_runs[case]
-    assert res.success
-    t, dev = _v_deviation(res)
-    assert t[-1] == 25.0
-    assert np.all(np.isfinite(np.asarray(res.theta)))
-    assert dev.max() <= 1e-5, dev.max()
-    # convergence to the target (V(25) = V0 e^-25)
-    err = np.max(np.abs(np.asarray(res.theta[-1]) - CASES[case]))
-    assert err < 1e-3, err
+    _assert_full_run_decays(tight_runs[case], case)
 
 
 def test_default_settings_case_i(default_run):
@@ -186,13 +190,9 @@ def test_constraint_residual_default(default_run):
 @pytest.mark.parametrize("case", CASES)
 def test_exact_guard_constraint_and_decay(exact_runs, case):
     res = exact_runs[case]
-    assert res.success
-    t, dev = _v_deviation(res)
-    assert t[-1] == 25.0
+    _assert_full_run_decays(res, case)
     rel = np.abs(np.asarray(res.residual)) / np.asarray(res.V)  # α = 1
     assert rel.max() <= 1e-8, rel.max()
-    assert dev.max() <= 1e-5, dev.max()
-    assert np.max(np.abs(np.asarray(res.theta[-1]) - CASES[case])) < 1e-3
 
 
 # --------------------------------------------------------------------------------------------
