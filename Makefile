@@ -1,16 +1,51 @@
 # Quickstart: `make reproduce` (the paper reproduction, case (i)) and `make test`.
-PYTHON ?= $(shell command -v python3.11 || command -v python3)
+# Needs make and a Python >= 3.12, which is found by itself (python3.14, python3.13, python3.12,
+# python3 on PATH that run and are >= 3.12, then pyenv's installed 3.12+, newest first);
+# override with `make PYTHON=/path/to/python3.12`.
 VENV ?= .venv
 PY := $(VENV)/bin/python
 ARGS ?=
+# pip constraints for the venv: the measured-good jax/jaxlib that `make test` (and so CI) runs;
+# `make venv CONSTRAINTS=` installs the newest releases pyproject.toml allows instead
+CONSTRAINTS ?= constraints.txt
 
-.PHONY: venv reproduce reproduce-all test lint bench bench-quick clean
+# exits 0 (printing the interpreter's real path) only for a Python >= 3.12 that runs
+PY_OK := -c 'import sys; ok = sys.version_info >= (3, 12); ok and print(sys.executable); sys.exit(not ok)'
+PYENV_PYTHONS := $$(for r in "$$(pyenv root 2>/dev/null)" "$${PYENV_ROOT:-}" "$$HOME/.pyenv"; do \
+	[ -n "$$r" ] && ls -d "$$r"/versions/3.1[2-9]*/bin/python 2>/dev/null; done | sort -rV)
+FIND_PYTHON := for c in python3.14 python3.13 python3.12 python3 $(PYENV_PYTHONS); do \
+	p=$$(command -v "$$c" 2>/dev/null) && "$$p" $(PY_OK) 2>/dev/null && break; done
+# recursive (`?=`): the search runs only when the venv recipe below runs
+PYTHON ?= $(shell $(FIND_PYTHON))
+NEED_PYTHON := pendax needs Python >= 3.12
+HOW_PYTHON := install it (pyenv install 3.12 / apt install python3.12 python3.12-venv / uv python \
+	install 3.12) or run make PYTHON=/path/to/python3.12
+NO_PYTHON := $(NEED_PYTHON) and none was found (tried python3.14, python3.13, python3.12 and \
+	python3 on PATH, and pyenv's versions/3.12+): $(HOW_PYTHON)
 
-$(VENV)/.installed: pyproject.toml
-	$(PYTHON) -m venv $(VENV)
+# an existing venv whose Python is < 3.12 or no longer runs is rebuilt
+VENV_STALE := $(shell [ -e $(VENV) ] && ! $(PY) $(PY_OK) >/dev/null 2>&1 && echo stale)
+
+.PHONY: venv reproduce reproduce-all test lint bench bench-quick clean FORCE
+
+$(VENV)/.installed: pyproject.toml $(CONSTRAINTS) $(if $(VENV_STALE),FORCE)
+	@if ! $(PY) $(PY_OK) >/dev/null 2>&1; then \
+	  if [ -z "$(PYTHON)" ]; then echo "$(NO_PYTHON)" >&2; exit 1; fi; \
+	  if ! $(PYTHON) $(PY_OK) >/dev/null 2>&1; then \
+	    echo "PYTHON=$(PYTHON) is $$($(PYTHON) --version 2>/dev/null || echo not a working Python):" \
+	      "$(NEED_PYTHON); $(HOW_PYTHON)" >&2; exit 1; fi; \
+	  if [ -e $(VENV) ]; then \
+	    echo "$(VENV) was built with $$($(PY) --version 2>/dev/null || echo a Python that no longer runs)" \
+	      "and $(NEED_PYTHON): removing it"; \
+	    rm -rf $(VENV); fi; \
+	  echo "creating $(VENV) with $(PYTHON) ($$($(PYTHON) --version 2>&1))"; \
+	  $(PYTHON) -m venv $(VENV) || { rm -rf $(VENV); echo "'$(PYTHON) -m venv' failed;" \
+	    "on Debian/Ubuntu: apt install python3.X-venv" >&2; exit 1; }; fi
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[test]'
+	$(PY) -m pip install --quiet $(if $(CONSTRAINTS),-c $(CONSTRAINTS)) -e '.[test]'
 	touch $@
+
+FORCE:
 
 venv: $(VENV)/.installed
 

@@ -20,6 +20,7 @@ MODULES = {
     "singular": "bench_singular",
     "tuning": "bench_tuning",
     "scaling": "bench_scaling",
+    "platform": "bench_platform",
 }
 
 

@@ -291,8 +291,9 @@ def _cell(s: str) -> str:
     return str(s).replace("|", "\\|").replace("\n", " ")
 
 
-ORDER = ("nominal", "uncertain", "sweep", "kernel", "scaling", "tuning", "singular")
+ORDER = ("platform", "nominal", "uncertain", "sweep", "kernel", "scaling", "tuning", "singular")
 TITLES = {
+    "platform": "Platform: is this jaxlib one of the slow releases? (elementwise kernels vs cho_solve)",
     "nominal": "Nominal closed loop, case (i), rtol 1e-7 / atol 1e-9",
     "uncertain": "Uncertain coupled system, case (i), rtol 1e-7 / atol 1e-10",
     "kernel": "Kernel: forward dynamics, closed-loop RHS, Jacobian (n = 10)",
