@@ -13,9 +13,10 @@ Same NumPy right-hand side, same tolerances and the same result dict as
     nlu       CVodeGetNumLinSolvSetups (each one an LU of I - γJ)
     nfev_total  all Python RHS calls (incl. the Jacobian's)
 
-NOTES.md: at CVODE's default max order 5 a CVODE run of case (i) "succeeded"
-with V off by 5.4·V0; with max order 2 it was right.  ``max_order`` is exposed
-and the V(t) check is in the dict: check it before timing.
+docs/paper-notes.md, "Solver experience": at CVODE's default max order 5 a
+CVODE run of case (i) "succeeded" with V off by 5.4·V0; with max order 2 it
+was right.  ``max_order`` is exposed and the V(t) check is in the dict: check
+it before timing.
 
 Install: ``bash benchmarks/setup_baselines.sh`` (Debian libsundials-dev 6.4 +
 ``scikits-odes==2.7.0``, built from source against it).

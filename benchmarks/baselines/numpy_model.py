@@ -5,10 +5,10 @@ An independent implementation (it does not import pendax) of
 * the equations of motion, Eqs. (4)-(8) and (25)-(29):
   ``M(θ) θ̈ = Q := -(S(θ)[θ̇]² + C θ̇ + D(θ̇) + F(θ))``;
 * the Lyapunov-constraint controller, Eq. (36), with the *corrected* Lyapunov
-  function (shared/paper/NOTES.md, typo 1)
+  function (docs/paper-notes.md, "The Lyapunov function")
   ``V = ½ a1 |θ-θf|² + ½ a2 |θ̇|² + a12 θ̇ᵀ(θ-θf)`` and a Tikhonov guard on
-  the denominator ``d = A M⁻¹ Aᵀ`` (NOTES.md, "The controller's singular
-  manifold"): ``λ = (b - A z) d / (d² + (δ V)²)``, ``Q^C = Aᵀ λ``;
+  the denominator ``d = A M⁻¹ Aᵀ`` (docs/paper-notes.md, "Guarding A = 0"):
+  ``λ = (b - A z) d / (d² + (δ V)²)``, ``Q^C = Aᵀ λ``;
 * the sliding-mode add-on of Sect. 4, Eqs. (37)-(44), on the coupled
   nominal + actual system, integrating the *actual* state (not the error).
 
@@ -71,9 +71,10 @@ def l_body_geometry(
 
     Outer corner at the origin, the ``a`` arm along +x, the ``b`` arm along +y,
     both of width ``t``.  Hinges at the mid-points of the two arm end faces:
-    (a, t/2) and (t/2, b).  ``upper='a'`` (default, NOTES.md's suggested
-    geometry: both caption angles are measured at the hinge on the a-arm) puts
-    the upper hinge on the end of the a-arm.  ``mirror`` flips the sign of ψ.
+    (a, t/2) and (t/2, b).  ``upper='a'`` (default, as in docs/paper-notes.md,
+    "Fig. 2 geometry": both caption angles are measured at the hinge on the
+    a-arm) puts the upper hinge on the end of the a-arm.  ``mirror`` flips the
+    sign of ψ.
 
     Returns a dict with area, mass, J (about the CM, normal axis), l, b (the
     ratio, so that the CM is at b·l from the upper hinge), bl, psi (rad), the

@@ -140,7 +140,8 @@ def _package_nominal(sol, info, p, c, dt, **extra):
     th, thd = Y[:n].T, Y[n : 2 * n].T
     out.update(t=t, theta=th, theta_dot=thd, QC=nm.control_force(p, c, th, thd), ts=sol.ts, sol=sol)
     out.update(lyapunov_check_fields(t, th, thd, c))
-    # the A = 0 crossing (NOTES.md): smallest |A| = |∂V/∂θ̇| at the solver's own steps in [0, 2] s
+    # the A = 0 crossing (docs/paper-notes.md, 'The singular manifold'): smallest
+    # |A| = |∂V/∂θ̇| at the solver's own steps in [0, 2] s
     early = sol.ts[sol.ts <= 2.0]
     Ye = sol(early)
     An = np.linalg.norm(c.a2 * Ye[n : 2 * n].T + c.a12 * (Ye[:n].T - c.theta_f), axis=-1)
