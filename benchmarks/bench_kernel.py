@@ -71,7 +71,7 @@ def run(quick: bool) -> list[dict]:
     case = px.paper_case("i")
     p, ctrl = case.p, case.controller
     n = p.n
-    vf = px.NominalVectorField(p, ctrl)
+    vf = px.NominalLoop(p, ctrl)
     rng = np.random.default_rng(0)
 
     def rand_states(k):

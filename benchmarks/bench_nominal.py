@@ -150,7 +150,7 @@ def run(quick: bool) -> list[dict]:
     )
 
     # --- pendax Kvaerno5 (diffrax ESDIRK).  With diffrax's default PID (I-controller) it
-    # stalls at the A = 0 grazing (NOTES.md); a PI controller (pcoeff = icoeff = 0.3) gets past.
+    # stalls at the A = 0 grazing (docs/paper-notes.md, 'Solver experience'); a PI controller (pcoeff = icoeff = 0.3) gets past.
     kv_steps = 5_000 if quick else 20_000
     variants = [("PI 0.3/0.3", dict(pcoeff=0.3, icoeff=0.3))]
     if not quick:
@@ -217,7 +217,7 @@ def run(quick: bool) -> list[dict]:
                         f"{t1:g} after {kv['stats'].get('steps', '?')} steps "
                         f"({kv['stats'].get('steps_rejected', '?')} rejected) in "
                         f"{kv['run_s']:.1f} s (max_steps {kv_steps}); stalls at the A = 0 "
-                        "grazing, t* ≈ 0.64 s (NOTES.md)"
+                        "grazing, t* ≈ 0.64 s (docs/paper-notes.md)"
                     ),
                 )
             )

@@ -41,7 +41,7 @@ def run(quick: bool) -> list[dict]:
         thd = jnp.asarray(rng.uniform(-1, 1, (256, n)))
         fd = jax.jit(jax.vmap(px.forward_dynamics, in_axes=(None, 0, 0)))
         tk, ck = _time(lambda fd=fd, p=p, th=th, thd=thd: fd(p, th, thd))
-        vf = px.NominalVectorField(p, ctrl)
+        vf = px.NominalLoop(p, ctrl)
         jac = jax.jit(
             jax.jacfwd(lambda y, vf=vf, n=n: jnp.concatenate(vf(0.0, (y[:n], y[n:]), None)))
         )

@@ -1,11 +1,10 @@
 """pendax: differentiable dynamics and control of n-body planar pendulums.
 
-Importing pendax enables JAX's 64-bit mode (`jax_enable_x64`): every array pendax makes is
-float64. The paper's tolerances (rtol 1e-7, atol 1e-10) and the sliding-mode gain
-beta/eps = 1e9 are beyond float32. It also turns off JAX's asynchronous CPU dispatch (below).
+Importing pendax enables JAX's 64-bit mode (`jax_enable_x64`), the one global setting it
+changes: every array pendax makes is float64. The paper's tolerances (rtol 1e-7, atol 1e-10)
+and the sliding-mode gain beta/eps = 1e9 are beyond float32.
 """
 
-import os
 from importlib.metadata import PackageNotFoundError, version
 
 import jax
@@ -16,17 +15,16 @@ except PackageNotFoundError:  # a source tree that was not installed
     __version__ = "0.1.0+unknown"
 
 jax.config.update("jax_enable_x64", True)
-# JAX's asynchronous CPU dispatch can leave a process waiting forever on a result that is never
-# signalled (jax-ml/jax#25861; seen here in about 1 in 3 processes running several long stiff
-# solves, every thread idle). pendax waits for its results anyway, so it turns it off;
-# PENDAX_CPU_ASYNC_DISPATCH=1 keeps JAX's default.
-if os.environ.get("PENDAX_CPU_ASYNC_DISPATCH", "0") != "1":
-    jax.config.update("jax_cpu_enable_async_dispatch", False)
 
 from ._bodies import Body as Body
 from ._bodies import l_body as l_body
 from ._bodies import polygon_area_centroid_inertia as polygon_area_centroid_inertia
 from ._bodies import polygon_body as polygon_body
+from ._closed_loop import CoupledLoop as CoupledLoop
+from ._closed_loop import NominalLoop as NominalLoop
+from ._closed_loop import SimulationError as SimulationError
+from ._closed_loop import TrackingErrorLoop as TrackingErrorLoop
+from ._closed_loop import solve_loop as solve_loop
 from ._control import ControlDiagnostics as ControlDiagnostics
 from ._control import LyapunovController as LyapunovController
 from ._control import SlidingModeController as SlidingModeController
@@ -49,10 +47,20 @@ from ._dynamics import potential_energy as potential_energy
 from ._dynamics import spd_solve as spd_solve
 from ._equilibrium import equilibrium_stiffness as equilibrium_stiffness
 from ._equilibrium import static_equilibrium as static_equilibrium
+from ._gains import GAIN_NAMES as GAIN_NAMES
+from ._gains import GainMap as GainMap
 from ._lyapunov import AbstractLyapunov as AbstractLyapunov
 from ._lyapunov import CustomLyapunov as CustomLyapunov
 from ._lyapunov import QuadraticLyapunov as QuadraticLyapunov
 from ._lyapunov import lyapunov_constraint as lyapunov_constraint
+from ._objectives import OBJECTIVE_TERMS as OBJECTIVE_TERMS
+from ._objectives import Trajectory as Trajectory
+from ._objectives import TuningProblem as TuningProblem
+from ._objectives import make_objective as make_objective
+from ._objectives import make_problem as make_problem
+from ._objectives import objective_terms as objective_terms
+from ._objectives import trajectory as trajectory
+from ._objectives import value_and_grad as value_and_grad
 from ._paper import PAPER_CASES as PAPER_CASES
 from ._paper import PaperCase as PaperCase
 from ._paper import paper_case as paper_case
@@ -60,12 +68,11 @@ from ._pendulum import PAPER_ACTUAL_DENSITIES as PAPER_ACTUAL_DENSITIES
 from ._pendulum import PAPER_DENSITY as PAPER_DENSITY
 from ._pendulum import Pendulum as Pendulum
 from ._pendulum import paper_pendulum as paper_pendulum
+from ._report import PRESETS as PRESETS
+from ._report import run_tuning_report as run_tuning_report
 from ._robust import beta_required as beta_required
 from ._robust import propose_beta as propose_beta
-from ._simulate import CoupledVectorField as CoupledVectorField
 from ._simulate import NominalResult as NominalResult
-from ._simulate import NominalVectorField as NominalVectorField
-from ._simulate import SimulationError as SimulationError
 from ._simulate import UncertainResult as UncertainResult
 from ._simulate import simulate as simulate
 from ._simulate import simulate_uncertain as simulate_uncertain
@@ -73,25 +80,15 @@ from ._solver import AbstractRosenbrock as AbstractRosenbrock
 from ._solver import Rodas4 as Rodas4
 from ._solver import Rodas5P as Rodas5P
 from ._solver import rosenbrock_stats as rosenbrock_stats
-from ._sweeps import Normal as Normal
 from ._sweeps import SweepResult as SweepResult
-from ._sweeps import UncertaintyModel as UncertaintyModel
-from ._sweeps import Uniform as Uniform
-from ._sweeps import paper_uncertainty as paper_uncertainty
 from ._sweeps import solve_nominal_dense as solve_nominal_dense
 from ._sweeps import sweep as sweep
 from ._sweeps import sweep_pendulums as sweep_pendulums
-from ._tuning import GAIN_NAMES as GAIN_NAMES
-from ._tuning import OBJECTIVE_TERMS as OBJECTIVE_TERMS
-from ._tuning import GainMap as GainMap
 from ._tuning import TuningError as TuningError
-from ._tuning import TuningProblem as TuningProblem
 from ._tuning import TuningResult as TuningResult
-from ._tuning import make_objective as make_objective
-from ._tuning import make_problem as make_problem
-from ._tuning import objective_terms as objective_terms
-from ._tuning import run_tuning_report as run_tuning_report
-from ._tuning import sample_actual_pendulums as sample_actual_pendulums
-from ._tuning import trajectory as trajectory
 from ._tuning import tune as tune
-from ._tuning import value_and_grad as value_and_grad
+from ._uncertainty import Normal as Normal
+from ._uncertainty import UncertaintyModel as UncertaintyModel
+from ._uncertainty import Uniform as Uniform
+from ._uncertainty import paper_uncertainty as paper_uncertainty
+from ._uncertainty import sample_actual_pendulums as sample_actual_pendulums

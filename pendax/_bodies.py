@@ -161,7 +161,7 @@ def l_body(
     end faces, $(a, t/2)$ and $(t/2, b)$. `upper_hinge="a"` (default) puts the upper hinge on
     the end of the `a` arm: both angles of Fig. 2's caption (52.125° and 24.444°) are measured
     at that hinge, which gives $\\psi = +27.681°$, $bl = 0.302076$ m, $l = 0.570088$ m
-    (NOTES.md). `upper_hinge="b"` uses the other end ($|\\psi| = 24.88°$, $bl = 0.3335$ m);
+    (docs/paper-notes.md, 'Fig. 2 geometry'). `upper_hinge="b"` uses the other end ($|\\psi| = 24.88°$, $bl = 0.3335$ m);
     `mirror=True` draws the mirror image (the sign of $\\psi$ flips).
 
     With the defaults: area 0.08 m², $m = 6.28$ kg, $J = 0.002833\\,t_h\\rho = 0.2224$ kg m².

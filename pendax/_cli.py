@@ -47,7 +47,7 @@ def _summary_nominal(case, res, res_timed, compile_s, args, solver_name, a2):
         "delta": float(case.controller.delta),
         "guard": case.controller.guard,
         "success": bool(res.success),
-        **{k: v for k, v in res_timed.stats.items()},
+        **{k: int(v) for k, v in res_timed.stats.items()},
         "wall_time_s": res_timed.wall_time_s,
         "compile_time_s": compile_s,
         "max_abs_error_20_25": err[late].max(axis=0).tolist(),
@@ -129,7 +129,7 @@ def _run_uncertain(px, case, args, out: Path):
         "atol": args.atol_uncertain,
         "solver": "Rodas5P",
         "success": bool(res.success),
-        **timed.stats,
+        **{k: int(v) for k, v in timed.stats.items()},
         "wall_time_s": timed.wall_time_s,
         "compile_time_s": compile_s,
         "densities_actual": list(map(float, px.PAPER_ACTUAL_DENSITIES[: case.p.n])),
@@ -153,7 +153,8 @@ def _run_uncertain(px, case, args, out: Path):
     np.savez(
         out / "trajectory.npz", t=np.asarray(res.t), theta=np.asarray(res.theta),
         thetadot=np.asarray(res.thetadot), theta_a=np.asarray(res.theta_a),
-        thetadot_a=np.asarray(res.thetadot_a), Qc=np.asarray(res.Q_c), Qu=np.asarray(res.Q_u),
+        thetadot_a=np.asarray(res.thetadot_a), e=np.asarray(res.e), edot=np.asarray(res.edot),
+        Qc=np.asarray(res.Q_c), Qu=np.asarray(res.Q_u),
         V=np.asarray(res.V), V_a=np.asarray(res.V_a), beta_required=np.asarray(res.beta_required),
     )  # fmt: skip
     (out / "summary.json").write_text(json.dumps(summary, indent=2))

@@ -3,14 +3,15 @@ sliding-mode add-on for the uncertain system (Eqs. 38–44).
 
 **The singular manifold.** $Q^C = A^T(b - AM^{-1}Q)/(AM^{-1}A^T)$ is $0/0$ where $A = 0$: at the
 end ($V \to 0$) and, in the paper's cases, once early on when $V$ is forced onto its floor
-$c|e|^2/(2a_2)$ (NOTES.md). pendax regularises the $m \times m$ Gram matrix
+$c|e|^2/(2a_2)$ (docs/paper-notes.md, 'The singular manifold'). pendax regularises the $m \times m$ Gram matrix
 $K = G G^T$ (a scalar $d = AM^{-1}A^T$ for one constraint) à la Tikhonov,
 
 $$\lambda = (K^2 + \mu^2 I)^{-1} K (b - AM^{-1}Q), \qquad \mu = \delta\,V,$$
 
 which equals $K^+(b - AM^{-1}Q)$ unless $K \lesssim \delta V$. The guard scales with $V$, so it
 leaves the final convergence ($K \propto V$ as $V \to 0$) untouched; `delta = 1e-15` by
-default (measured in `benchmarks/bench_singular.py`; NOTES.md: $\ge 10^{-8}$ visibly changes the run).
+default (measured in `benchmarks/bench_singular.py`; docs/paper-notes.md, 'Guarding A = 0':
+$\ge 10^{-8}$ visibly changes the run).
 Values and gradients are finite everywhere, $A = 0$ and $V = 0$ included.
 
 **The exact guard** (`guard="exact"`, for the quadratic V of Eq. 35). Tikhonov alone
@@ -202,11 +203,7 @@ class LyapunovController(eqx.Module):
         v = self.V(theta, thetadot)
         A, b = lyapunov_constraint(self.V, theta, thetadot)
         N = self._weight(theta)
-        split = (
-            self.V.constraint_split(theta, thetadot)
-            if hasattr(self.V, "constraint_split")
-            else None
-        )
+        split = self.V.constraint_split(theta, thetadot)
         Q_c, lam = fundamental_control(M, Q, A, b, N, self.delta * v, split, self.guard)
         if N is not None:
             Q_c = eqx.error_if(

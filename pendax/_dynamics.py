@@ -13,7 +13,6 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
-from . import _linalg
 from ._pendulum import Pendulum
 
 __all__ = [
@@ -149,12 +148,12 @@ def generalized_forces(
 
 
 def spd_solve(a: Float[Array, "n n"], rhs: Float[Array, "n ..."]) -> Float[Array, "n ..."]:
-    r"""Solve $a x = \mathrm{rhs}$ for symmetric positive definite $a$ by Cholesky.
+    r"""Solve $a x = \mathrm{rhs}$ for symmetric positive definite $a$ by Cholesky (LAPACK).
 
     A `jax.lax.custom_linear_solve`: its derivatives, $\dot x = a^{-1}(\dot{\mathrm{rhs}} - \dot a x)$
     and the transpose, are solves with the same $a$, never derivatives of the factorisation
-    (differentiating through `cholesky` costs ~50× more under `jacfwd`, NOTES.md). The solve is
-    LAPACK for one matrix and plain XLA once `vmap` batches $a$ (`pendax._linalg`).
+    (differentiating through `cholesky` costs ~50× more under `jacfwd`). Batched by `vmap` into
+    one batched LAPACK call.
     """
     rhs = jnp.asarray(rhs)
     vec = rhs.ndim == 1
@@ -162,7 +161,9 @@ def spd_solve(a: Float[Array, "n n"], rhs: Float[Array, "n ..."]) -> Float[Array
     x = jax.lax.custom_linear_solve(
         lambda v: a @ v,
         r,
-        solve=lambda _, v: _linalg.spd_solve_dispatch(a, v),
+        solve=lambda _, v: jax.scipy.linalg.cho_solve(
+            jax.scipy.linalg.cho_factor(a, lower=True), v
+        ),
         symmetric=True,
     )
     return x[:, 0] if vec else x

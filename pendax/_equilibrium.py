@@ -21,7 +21,7 @@ def static_equilibrium(p: Pendulum) -> Float[Array, " n"]:
     decouples body by body and is solved in closed form, $\theta_i = -\arg(m_ib_ie^{i\psi_i} + \bar m_i)$,
     the root where $\partial f_i/\partial\theta_i = g l_i|m_ib_ie^{i\psi_i} + \bar m_i| > 0$,
     i.e. the potential energy's minimum. For the paper's L-bodies
-    $\theta_1 \approx -0.026$ rad, ..., $\theta_{10} = -\psi$ (NOTES.md), not $\theta = 0$.
+    $\theta_1 \approx -0.026$ rad, ..., $\theta_{10} = -\psi$ (docs/paper-notes.md, 'The start state'), not $\theta = 0$.
     Check with `gravity_forces(p, theta) == 0` and `equilibrium_stiffness(p, theta) > 0`.
     """
     re = p.m * p.b * jnp.cos(p.psi) + _mbar(p.m)

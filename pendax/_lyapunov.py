@@ -22,13 +22,22 @@ __all__ = ["AbstractLyapunov", "QuadraticLyapunov", "CustomLyapunov", "lyapunov_
 
 
 class AbstractLyapunov(eqx.Module):
-    """A Lyapunov function $V(\\theta, \\dot\\theta) \\ge 0$ with a decay rate $\\alpha > 0$."""
+    """A Lyapunov function $V(\\theta, \\dot\\theta) \\ge 0$ with a decay rate $\\alpha > 0$
+    and, where it has one, the target configuration `theta_f` (None if it has none)."""
 
     alpha: eqx.AbstractVar[Float[Array, ""]]
+    theta_f: eqx.AbstractVar[Float[Array, " n"] | None]
 
     @abc.abstractmethod
     def __call__(self, theta: Float[Array, " n"], thetadot: Float[Array, " n"]) -> Float[Array, ""]:
         """$V(\\theta, \\dot\\theta)$."""
+
+    @abc.abstractmethod
+    def constraint_split(
+        self, theta: Float[Array, " n"], thetadot: Float[Array, " n"]
+    ) -> tuple[Float[Array, " n"], Float[Array, ""]] | None:
+        """$(g, h)$ with $b = A\\cdot g + h$ exactly (Eq. 32), or None where V has no such
+        split (then the controller forms $b - AM^{-1}Q$ directly)."""
 
 
 def _check_alpha(alpha) -> Array:
@@ -42,7 +51,8 @@ def _check_alpha(alpha) -> Array:
 
 
 class QuadraticLyapunov(AbstractLyapunov):
-    r"""The quadratic Lyapunov function of Eq. (35), with the cross term corrected (NOTES.md):
+    r"""The quadratic Lyapunov function of Eq. (35), with the cross term corrected
+    (docs/paper-notes.md, 'The Lyapunov function'):
 
     $$V = \tfrac12 a_1 e^Te + \tfrac12 a_2\dot\theta^T\dot\theta + a_{12}\dot\theta^Te,
     \qquad e = \theta - \theta^{final}.$$
@@ -51,7 +61,7 @@ class QuadraticLyapunov(AbstractLyapunov):
     rate defaults to $\alpha = 2a_{12}/a_2$, the value that keeps the constraint consistent
     where $A = 0$ (Sect. 3.2). Exactly $a_2V = \tfrac12|A|^2 + \tfrac12 c|e|^2$ with
     $c = a_1a_2 - a_{12}^2$: $V$ can only fall to $c|e|^2/(2a_2)$ with $A \ne 0$
-    (NOTES.md, "the singular manifold").
+    (docs/paper-notes.md, "The singular manifold").
     """
 
     a1: Float[Array, ""]
@@ -130,19 +140,32 @@ class CustomLyapunov(AbstractLyapunov):
 
     `fn` must be a JAX-traceable function, positive definite about the target and zero there;
     its gradients (for $A$ and $b$) come from autodiff. `params` (any pytree, default None) is
-    passed as a third argument when given, so it can be differentiated or vmapped.
+    passed as a third argument when given, so it can be differentiated or vmapped. `theta_f`
+    (optional) names the target, for the reports that measure the distance to it.
     """
 
     fn: Callable
     alpha: Float[Array, ""]
     params: object = None
+    theta_f: Float[Array, " n"] | None = None
 
-    def __init__(self, fn: Callable, alpha: ArrayLike, params: object = None):
+    def __init__(
+        self,
+        fn: Callable,
+        alpha: ArrayLike,
+        params: object = None,
+        theta_f: ArrayLike | None = None,
+    ):
         if not callable(fn):
             raise ValueError("fn: must be callable as fn(theta, thetadot[, params]).")
         self.fn = fn
         self.alpha = _check_alpha(alpha)
         self.params = params
+        self.theta_f = None if theta_f is None else jnp.asarray(theta_f, dtype=jnp.float64)
+
+    def constraint_split(self, theta, thetadot) -> None:
+        """None: a user V has no known split of b."""
+        return None
 
     def __call__(self, theta, thetadot):
         v = (

@@ -44,7 +44,7 @@ class Pendulum(eqx.Module):
     - `c_hat`, `d_hat`: hinge damping, torque at hinge $i$ =
       $\hat c_i \Delta\omega_i + \hat d_i \Delta\omega_i^3$ with
       $\Delta\omega_i = \dot\theta_i - \dot\theta_{i-1}$ (Eq. 24); non-negative;
-    - `g`: gravitational acceleration (m/s², default 9.81; NOTES.md);
+    - `g`: gravitational acceleration (m/s², default 9.81; docs/paper-notes.md, 'Gravity');
     - `outline`: optional polygons `(n, k, 2)` in each body's hinge frame, for drawing only.
 
     Construction validates the values (when they are concrete): a `ValueError` names the

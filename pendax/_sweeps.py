@@ -5,26 +5,21 @@ The paper shows one draw of ten densities and claims the add-on works for every 
 simulates each against the nominal system and reports per-sample tracking statistics.
 
 **Formulation.** The nominal closed loop is solved *once* (Rodas5P, dense output, tight
-tolerance); every sample integrates only its tracking error $(e_a, \dot e_a)$ (2n states):
-$\ddot e_a = M_a^{-1}(Q_a + Q^C + Q^u) - M^{-1}(Q + Q^C)$ at $\theta_a = \theta(t) + e_a$ with the
-nominal state $\theta(t)$ from the dense solution (Eqs. 46–47, 60). Integrating the small error
-state keeps its ~1e-10 digits, which the actual state $\theta_a \approx 3$ rad at rtol 1e-7 would
-lose (measured: 3e-8 of spurious error); the nominal is fixed, so the error formulation's failure
-in a *coupled* solve (NOTES.md) does not arise. Per-sample numbers agree with the coupled
-`simulate_uncertain` (max |e_a| 1.50303e-10 vs 1.50306e-10 on one sample) and are taken at every
-accepted step of the error solve.
+tolerance); every sample integrates only its tracking error (`TrackingErrorLoop`, 2n states).
+Integrating the small error state keeps its ~1e-10 digits, which the actual state
+$\theta_a \approx 3$ rad at rtol 1e-7 would lose (measured: 3e-8 of spurious error); the nominal
+is fixed, so the error formulation's failure in a *coupled* solve does not arise. Per-sample
+numbers agree with the coupled `simulate_uncertain` (max |e_a| 1.50303e-10 vs 1.50306e-10 on
+one sample) and are taken at every accepted step of the error solve (`TrackingErrorLoop.observe`).
 
-**Scale-out.** Samples run in fixed-size chunks (bounded memory for any count), each chunk
-`vmap`ped and sharded over all local devices with `jax.shard_map` (each device runs its own
-adaptive loop), and across processes with `jax.distributed` (chunks dealt round-robin, results
-all-gathered). A sample's numbers do not depend on the chunk, device or process it ran on
-(to a few ulp across device counts).
+**Scale-out** (`pendax._distributed`): samples run in fixed-size chunks (bounded memory for
+any count), each chunk `vmap`ped and sharded over all local devices, and across processes
+with `jax.distributed`.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 import time
 from collections.abc import Callable
@@ -34,212 +29,68 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, PartitionSpec
-from jaxtyping import Array, ArrayLike, Float
+from jaxtyping import ArrayLike
 
+from ._closed_loop import TRACKING_STATS, NominalLoop, TrackingErrorLoop, solve_loop
 from ._control import LyapunovController, SlidingModeController
-from ._dynamics import forward_dynamics
-from ._pendulum import PAPER_DENSITY, Pendulum, _concrete
-from ._robust import beta_required
-from ._simulate import NominalVectorField, _check_tolerances
-from ._solver import Rodas5P
+from ._distributed import chunk_indices, device_map, gather_chunks, process_chunks
+from ._pendulum import Pendulum
+from ._simulate import _check_tolerances
+from ._uncertainty import UncertaintyModel
 
-__all__ = [
-    "Uniform",
-    "Normal",
-    "UncertaintyModel",
-    "paper_uncertainty",
-    "SweepResult",
-    "solve_nominal_dense",
-    "sweep",
-    "sweep_pendulums",
-]
-
-_FIELDS = ("density", "m", "J", "l", "b", "psi", "c_hat", "d_hat")
-
-
-class Uniform(eqx.Module):
-    """Per-body uniform distribution on `[low, high]` (scalars broadcast over the bodies)."""
-
-    low: Float[Array, "..."]
-    high: Float[Array, "..."]
-
-    def __init__(self, low: ArrayLike, high: ArrayLike):
-        self.low = jnp.asarray(low, dtype=jnp.float64)
-        self.high = jnp.asarray(high, dtype=jnp.float64)
-        lo, hi = _concrete(self.low), _concrete(self.high)
-        if lo is not None and hi is not None:
-            if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(hi > lo)):
-                raise ValueError(f"Uniform: need finite low < high, got low={lo}, high={hi}.")
-
-    def sample(self, key, shape):
-        return jax.random.uniform(key, shape, minval=self.low, maxval=self.high)
-
-
-class Normal(eqx.Module):
-    """Per-body normal distribution `N(mean, std²)` truncated to `[low, high]`."""
-
-    mean: Float[Array, "..."]
-    std: Float[Array, "..."]
-    low: Float[Array, "..."]
-    high: Float[Array, "..."]
-
-    def __init__(
-        self, mean: ArrayLike, std: ArrayLike, low: ArrayLike = -np.inf, high: ArrayLike = np.inf
-    ):
-        self.mean, self.std, self.low, self.high = (
-            jnp.asarray(x, dtype=jnp.float64) for x in (mean, std, low, high)
-        )
-        c = [_concrete(x) for x in (self.mean, self.std, self.low, self.high)]
-        if all(x is not None for x in c):
-            mean, std, lo, hi = c
-            if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(std)) and np.all(std > 0)):
-                raise ValueError(f"Normal: need a finite mean and std > 0, got {mean}, {std}.")
-            if not np.all(hi > lo) or not np.all((mean >= lo) & (mean <= hi)):
-                raise ValueError(f"Normal: need low < mean < high, got low={lo}, high={hi}.")
-
-    def sample(self, key, shape):
-        lo = (self.low - self.mean) / self.std
-        hi = (self.high - self.mean) / self.std
-        return self.mean + self.std * jax.random.truncated_normal(key, lo, hi, shape)
-
-
-class UncertaintyModel(eqx.Module):
-    """Distributions of the actual pendulum's parameters.
-
-    `dists` maps a parameter name to a `Uniform` or `Normal` drawn per body: `"density"`
-    (scales `m` and `J` from `reference_density`, as in Sect. 4.2), or any `Pendulum` field
-    `"m"`, `"J"`, `"l"`, `"b"`, `"psi"`, `"c_hat"`, `"d_hat"` (absolute values). Parameters not
-    named keep their nominal values. Draws are validated like a `Pendulum` (positive m, J, l, b;
-    non-negative damping) by clipping the distribution bounds where needed.
-    """
-
-    dists: dict
-    reference_density: float = eqx.field(static=True, default=PAPER_DENSITY)
-
-    def __check_init__(self):
-        if not self.dists:
-            raise ValueError("dists: name at least one uncertain parameter.")
-        for k, d in self.dists.items():
-            if k not in _FIELDS:
-                raise ValueError(f"dists: unknown parameter {k!r}; choose from {_FIELDS}.")
-            if not isinstance(d, Uniform | Normal):
-                raise ValueError(f"dists[{k!r}]: must be Uniform or Normal.")
-            lo = _concrete(d.low)
-            if k in ("density", "m", "J", "l", "b") and lo is not None and np.any(lo <= 0):
-                raise ValueError(f"dists[{k!r}]: the lower bound must be positive, got {lo}.")
-            if k in ("c_hat", "d_hat") and lo is not None and np.any(lo < 0):
-                raise ValueError(f"dists[{k!r}]: the lower bound must be non-negative, got {lo}.")
-
-    def sample(self, key: Array, p: Pendulum, num: int) -> tuple[dict, Pendulum]:
-        """`num` actual pendulums around `p`: `(values, batched_pendulum)`, `values[name]`
-        of shape `(num, n)`. Sample `i` depends only on `(key, i)`, not on `num`."""
-        if not (isinstance(num, int | np.integer) and num > 0):
-            raise ValueError(f"samples: must be a positive integer, got {num!r}.")
-        keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(num))
-        return _sample_keys(self, p, keys)
-
-
-@eqx.filter_jit
-def _sample_keys(model: UncertaintyModel, p: Pendulum, keys: Array):
-    names = sorted(model.dists)
-
-    def one(k):
-        sub = jax.random.split(k, len(names))
-        vals = {nm: model.dists[nm].sample(s, (p.n,)) for nm, s in zip(names, sub, strict=True)}
-        q = p
-        if "density" in vals:
-            q = q.with_densities(vals["density"], model.reference_density)
-        for nm in names:
-            if nm != "density":
-                q = eqx.tree_at(lambda r, nm=nm: getattr(r, nm), q, vals[nm])
-        return vals, q
-
-    return jax.vmap(one)(keys)
-
-
-def paper_uncertainty(n: int = 10, halfwidth: float = 150.0) -> UncertaintyModel:
-    """Per-body density uniform in 7850 ± `halfwidth` kg/m³ (Sect. 4.2)."""
-    return UncertaintyModel({"density": Uniform(jnp.full(n, PAPER_DENSITY - halfwidth),
-                                                jnp.full(n, PAPER_DENSITY + halfwidth))})  # fmt: skip
+__all__ = ["SweepResult", "solve_nominal_dense", "sweep", "sweep_pendulums"]
 
 
 def solve_nominal_dense(
-    p: Pendulum, controller: LyapunovController, theta0: Array, t1: float, rtol: float, atol: float,
-    max_steps: int = 100_000,
+    p: Pendulum, controller: LyapunovController, theta0: ArrayLike, t1: float, rtol: float,
+    atol: float, max_steps: int = 100_000,
 ) -> diffrax.Solution:  # fmt: skip
-    """The nominal closed loop solved once with dense output (for the sweep's actual solves)."""
-    sol = _nominal_dense(p, controller, jnp.asarray(theta0, jnp.float64), t1, rtol, atol, max_steps)
+    """The nominal closed loop solved once with dense output (the sweep's reference run)."""
+    theta0 = jnp.asarray(theta0, jnp.float64)
+    sol = _nominal_dense(NominalLoop(p, controller), theta0, t1, rtol, atol, max_steps)
     if not bool(sol.result == diffrax.RESULTS.successful):
         raise RuntimeError(
-            f"The nominal solve of the sweep failed: {sol.result}. Try a larger max_steps."
+            f"The nominal solve of the sweep failed: {diffrax.RESULTS[sol.result]} "
+            "Try a larger max_steps."
         )
     return sol
 
 
 @eqx.filter_jit
-def _nominal_dense(p, controller, theta0, t1, rtol, atol, max_steps):
-    return diffrax.diffeqsolve(
-        diffrax.ODETerm(NominalVectorField(p, controller)), Rodas5P(), 0.0, t1, 1e-4,
-        (theta0, jnp.zeros_like(theta0)), saveat=diffrax.SaveAt(dense=True, t1=True),
-        stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol), max_steps=max_steps,
-        throw=False,
+def _nominal_dense(loop, theta0, t1, rtol, atol, max_steps):
+    return solve_loop(
+        loop, (theta0, jnp.zeros_like(theta0)), t1, saveat=diffrax.SaveAt(dense=True, t1=True),
+        rtol=rtol, atol=atol, max_steps=max_steps,
     )  # fmt: skip
 
 
-class _Args(eqx.Module):
-    nominal: diffrax.Solution
-    p: Pendulum
-    p_actual: Pendulum
-    controller: LyapunovController
-    smc: SlidingModeController
+@dataclasses.dataclass(frozen=True)
+class _TrackOne:
+    """One sample's tracking-error solve and its per-sample statistics (hashable: the compiled
+    chunk program is cached on it)."""
 
+    t1: float
+    rtol: float
+    atol: float
+    max_steps: int
 
-def _error_vf(t, y, a: _Args):
-    r"""Tracking-error dynamics: $\ddot e_a = M_a^{-1}(Q_a + Q^C + Q^u) - M^{-1}(Q + Q^C)$ at
-    $\theta_a = \theta(t) + e_a$, with the nominal state $\theta(t)$ from the dense solution."""
-    theta, thetadot = a.nominal.evaluate(t)
-    e, edot = y
-    d = a.controller.diagnostics(a.p, theta, thetadot)
-    tau = d.Q_c + a.smc(e, edot)
-    return edot, forward_dynamics(a.p_actual, theta + e, thetadot + edot, tau) - d.thetadd
-
-
-def _step_stats(t, y, a: _Args):
-    theta, thetadot = a.nominal.evaluate(t)
-    e, edot = y
-    qc = a.controller(a.p, theta, thetadot)
-    qu = a.smc(e, edot)
-    br = beta_required(a.p, a.p_actual, a.smc.k, qc, theta, thetadot, theta + e, thetadot + edot)
-    return jnp.stack([
-        jnp.max(jnp.abs(e)), jnp.max(jnp.abs(edot)), jnp.linalg.norm(a.smc.sliding_variable(e, edot)),
-        jnp.max(jnp.abs(qu)), br,
-    ])  # fmt: skip
-
-
-_STATS = ("max_abs_e", "max_abs_edot", "max_norm_s", "peak_abs_Qu", "beta_required")
-
-
-def _solve_one(static, nominal, p, controller, smc, theta0, theta_f, p_actual):
-    t1, rtol, atol, max_steps = static
-    args = _Args(nominal, p, p_actual, controller, smc)
-    z = jnp.zeros_like(theta0)
-    sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(_error_vf), Rodas5P(linear_solver="xla"), 0.0, t1, 1e-6, (z, z),
-        args=args,
-        saveat=diffrax.SaveAt(subs=[diffrax.SubSaveAt(steps=True, fn=_step_stats), diffrax.SubSaveAt(t1=True)]),
-        stepsize_controller=diffrax.PIDController(rtol=rtol, atol=atol), max_steps=max_steps,
-        throw=False,
-    )  # fmt: skip
-    ts, stats = sol.ts[0], sol.ys[0]
-    filled = jnp.isfinite(ts)[:, None]
-    per = jnp.max(jnp.where(filled, stats, -jnp.inf), axis=0)
-    theta_T = sol.ys[1][0][-1] + nominal.ys[0][-1]
-    out = {k: per[i] for i, k in enumerate(_STATS)}
-    out["final_error"] = jnp.max(jnp.abs(theta_T - theta_f))
-    out["success"] = sol.result == diffrax.RESULTS.successful
-    out["steps"] = sol.stats["num_steps"]
-    return out
+    def __call__(self, shared, p_actual):
+        nominal, p, controller, smc, theta_f = shared
+        loop = TrackingErrorLoop(nominal, p, p_actual, controller, smc)
+        z = jnp.zeros_like(p.m)
+        saveat = diffrax.SaveAt(
+            subs=[diffrax.SubSaveAt(steps=True, fn=loop.observe), diffrax.SubSaveAt(t1=True)]
+        )
+        sol = solve_loop(loop, (z, z), self.t1, saveat=saveat, rtol=self.rtol, atol=self.atol,
+                         dt0=1e-6, max_steps=self.max_steps)  # fmt: skip
+        filled = jnp.isfinite(sol.ts[0])[:, None]
+        per = jnp.max(jnp.where(filled, sol.ys[0], -jnp.inf), axis=0)
+        theta_T = sol.ys[1][0][-1] + nominal.ys[0][-1]
+        out = {k: per[i] for i, k in enumerate(TRACKING_STATS)}
+        out["final_error"] = jnp.max(jnp.abs(theta_T - theta_f))
+        out["success"] = sol.result == diffrax.RESULTS.successful
+        out["steps"] = sol.stats["num_steps"]
+        return out
 
 
 @dataclasses.dataclass(frozen=True)
@@ -309,23 +160,6 @@ class SweepResult:
         }
 
 
-@functools.lru_cache(maxsize=16)
-def _chunk_runner(static, devices: tuple, batching: str):
-    mesh = Mesh(np.array(devices), ("s",))
-    one = lambda nom, p, c, smc, th0, thf, pa: _solve_one(static, nom, p, c, smc, th0, thf, pa)
-    if batching == "vmap":
-        batched = jax.vmap(one, in_axes=(None, None, None, None, None, None, 0))
-    else:
-
-        def batched(nom, p, c, smc, th0, thf, pas):
-            return jax.lax.map(lambda pa: one(nom, p, c, smc, th0, thf, pa), pas)
-
-    rep, shd = PartitionSpec(), PartitionSpec("s")
-    f = jax.shard_map(batched, mesh=mesh, in_specs=(rep, rep, rep, rep, rep, rep, shd), out_specs=shd,
-                      check_vma=False)  # fmt: skip
-    return eqx.filter_jit(f)
-
-
 def sweep(
     p: Pendulum,
     controller: LyapunovController,
@@ -364,7 +198,6 @@ def sweep_pendulums(
     chunk_size: int = 64,
     max_steps: int = 20_000,
     devices: list | None = None,
-    batching: str = "vmap",
     progress: bool = False,
     callback: Callable[[int, int, float], None] | None = None,
 ) -> SweepResult:
@@ -396,17 +229,14 @@ def sweep_pendulums(
     nd = len(devices)
     chunk = int(chunk_size) * nd
     theta0 = jnp.asarray(theta0, jnp.float64)
-    theta_f = controller.V.theta_f if hasattr(controller.V, "theta_f") else jnp.full(p.n, jnp.nan)
+    theta_f = controller.V.theta_f
+    theta_f = jnp.full(p.n, jnp.nan) if theta_f is None else jnp.broadcast_to(theta_f, (p.n,))
     t_start = time.perf_counter()
     nominal = solve_nominal_dense(p, controller, theta0, t1, nominal_rtol, nominal_atol)
     n_chunks = int(math.ceil(samples / chunk))
-    pid, pcount = jax.process_index(), jax.process_count()
-    mine = list(range(pid, n_chunks, pcount))
-    if batching not in ("vmap", "map"):
-        raise ValueError(f"batching: must be 'vmap' or 'map', got {batching!r}.")
-    run = _chunk_runner(
-        (float(t1), float(rtol), float(atol), int(max_steps)), tuple(devices), batching
-    )
+    mine = process_chunks(n_chunks)
+    run = device_map(_TrackOne(float(t1), float(rtol), float(atol), int(max_steps)), tuple(devices))
+    shared = (nominal, p, controller, smc, theta_f)
     results = []
     bar = None
     if progress:
@@ -414,11 +244,9 @@ def sweep_pendulums(
 
         bar = tqdm(total=len(mine) * chunk, unit="sample", desc="sweep")
     for j, c in enumerate(mine):
-        idx = np.minimum(np.arange(c * chunk, (c + 1) * chunk), samples - 1)  # pad by repetition
+        idx = chunk_indices(c, chunk, samples)
         sub = jax.tree_util.tree_map(lambda x, idx=idx: x[idx], actuals)
-        out = run(nominal, p, controller, smc, theta0, theta_f, sub)
-        out = jax.tree_util.tree_map(np.asarray, out)
-        results.append(out)
+        results.append(jax.tree_util.tree_map(np.asarray, run(shared, sub)))
         if bar is not None:
             el = time.perf_counter() - t_start
             bar.update(chunk)
@@ -428,24 +256,7 @@ def sweep_pendulums(
     if bar is not None:
         bar.close()
     stacked = {k: np.stack([r[k] for r in results]) for k in results[0]}  # (my_chunks, chunk)
-    if pcount > 1:
-        from jax.experimental import multihost_utils
-
-        per_proc = int(math.ceil(n_chunks / pcount))
-        pad = per_proc - len(mine)
-        stacked = {
-            k: np.concatenate([v, np.repeat(v[-1:], pad, 0)]) if pad else v
-            for k, v in stacked.items()
-        }
-        gathered = multihost_utils.process_allgather(
-            stacked, tiled=False
-        )  # (pcount, per_proc, chunk)
-        full = {k: np.empty((n_chunks, chunk), np.asarray(v).dtype) for k, v in gathered.items()}
-        for q in range(pcount):
-            for jj, c in enumerate(range(q, n_chunks, pcount)):
-                for k in full:
-                    full[k][c] = np.asarray(gathered[k])[q, jj]
-        stacked = full
+    stacked = gather_chunks(stacked, n_chunks)
     stats = {k: v.reshape(-1)[:samples] for k, v in stacked.items()}
     stats["success"] = stats["success"].astype(bool)
     stats["within_bounds"] = (stats["max_abs_e"] <= float(smc.bound_e)) & (
@@ -455,5 +266,5 @@ def sweep_pendulums(
     return SweepResult(
         params={k: np.asarray(v) for k, v in (params or {}).items()}, stats=stats,
         bound_e=float(smc.bound_e), bound_edot=float(smc.bound_edot), beta=float(smc.beta),
-        eps=float(smc.eps), wall_time_s=wall, devices=nd, processes=pcount,
+        eps=float(smc.eps), wall_time_s=wall, devices=nd, processes=jax.process_count(),
     )  # fmt: skip

@@ -28,6 +28,8 @@ __all__ = [
     "plot_singular_manifold",
     "plot_tracking",
     "animate",
+    "plot_sweep",
+    "plot_before_after",
 ]
 
 GROUPS = ((1, 3, 5), (7, 9, 10))
@@ -159,7 +161,8 @@ def plot_singular_manifold(
     window=(0.5, 0.8), title="The singular manifold A = 0", path=None,
 ):  # fmt: skip
     """$|A|$, the normalised distance $|A|^2/(2a_2V)$ (floor 0), $\\lambda$ and $Q^C$ where the
-    controller grazes $A = 0$ (NOTES.md), over the whole run and zoomed on `window`."""
+    controller grazes $A = 0$ (docs/paper-notes.md, 'The singular manifold'), over the whole
+    run and zoomed on `window`."""
     t, norm_A, V, lam, Q_c = (np.asarray(x) for x in (t, norm_A, V, lam, Q_c))
     fig, axes = plt.subplots(2, 3, figsize=(14, 6.5))
     src = [(t, norm_A, V)]
@@ -277,5 +280,38 @@ def plot_sweep(result, title="Monte-Carlo sweep", path=None):
     axes[2].legend(fontsize=8)
     fig.suptitle(f"{title}: {ok.sum()}/{len(ok)} succeeded, "
                  f"{np.mean(st['within_bounds'] & ok):.1%} within bounds")  # fmt: skip
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_before_after(rb, ra, res, uncertain, path=None, theta_f=0.0):
+    """V, torques and errors of two runs (`rb` with the initial gains, `ra` with the tuned ones
+    of the `TuningResult` `res`): `pendax tune`'s `before_after.png`."""
+    fig, ax = plt.subplots(3, 1, figsize=(7, 8), sharex=True)
+    for r, lab, c in ((rb, "paper gains", "C0"), (ra, "tuned gains", "C3")):
+        t = np.asarray(r.t)
+        ax[0].semilogy(t, np.asarray(r.V), c, label=lab)
+        q = np.asarray(r.Q_c)
+        ax[1].plot(t, q, c, lw=0.7, alpha=0.8)
+        ax[1].plot([], [], c, label=lab)
+        if uncertain:
+            err = np.max(np.abs(np.asarray(r.e)), axis=1)
+            ax[2].semilogy(t, np.maximum(err, 1e-300), c, label=lab)
+        else:
+            err = np.linalg.norm(np.asarray(r.theta) - theta_f, axis=1)
+            ax[2].semilogy(t, np.maximum(err, 1e-300), c, label=lab)
+    ax[0].set_ylabel("V")
+    ax[1].set_ylabel("$Q^C$ (N m)")
+    ax[2].set_ylabel(r"$\max_i|e_{a,i}|$ (rad)" if uncertain else r"$\|\theta-\theta_f\|$ (rad)")
+    ax[2].set_xlabel("t (s)")
+    g0, g1 = res.initial_gains, res.gains
+    ax[0].set_title(
+        "before: " + ", ".join(f"{k}={g0[k]:.3g}" for k in res.names)
+        + "\nafter: " + ", ".join(f"{k}={g1[k]:.3g}" for k in res.names),
+        fontsize=9,
+    )  # fmt: skip
+    for a in ax:
+        a.legend(fontsize=8)
+        a.grid(alpha=0.3)
     fig.tight_layout()
     return _save(fig, path)

@@ -1,11 +1,6 @@
 import os
 
 os.environ.setdefault("MPLBACKEND", "Agg")
-# XLA's multi-threaded Eigen pool on CPU can deadlock intermittently (seen here: idle processes
-# with every thread waiting on a lock); our matrices are 10x10 to 40x40, it buys nothing.
-NO_EIGEN_THREADS = "--xla_cpu_multi_thread_eigen=false"
-if NO_EIGEN_THREADS not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + NO_EIGEN_THREADS).strip()
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402

@@ -54,7 +54,7 @@ def test_nominal_files_and_summary(outdir):
     np.testing.assert_allclose(s["peak_abs_Qc"], np.abs(z["Qc"]).max(0), rtol=1e-14)
     dev = np.max(np.abs(z["V"] / (z["V"][0] * np.exp(-t)) - 1))
     assert s["max_rel_dev_V_from_exponential"] == pytest.approx(dev, rel=1e-12)
-    assert 0.6 <= s["t_min_norm_A_first_2s"] <= 0.7  # the grazing of A = 0 (NOTES.md)
+    assert 0.6 <= s["t_min_norm_A_first_2s"] <= 0.7  # the grazing of A = 0 (docs/paper-notes.md)
     assert s["guard"] == "tikhonov" and s["delta"] == 1e-15
 
 
@@ -65,10 +65,11 @@ def test_uncertain_files_and_summary(outdir):
     s = json.loads((d / "summary.json").read_text())
     assert all(k in s for k in UNCERTAIN_KEYS)
     z = np.load(d / "trajectory.npz")
-    for k in ("t", "theta", "thetadot", "theta_a", "thetadot_a", "Qc", "Qu"):
+    for k in ("t", "theta", "thetadot", "theta_a", "thetadot_a", "e", "edot", "Qc", "Qu"):
         assert k in z
-    e = np.abs(z["theta_a"] - z["theta"])
-    np.testing.assert_allclose(s["max_abs_e"], e.max(0), rtol=1e-12)
+    np.testing.assert_allclose(s["max_abs_e"], np.abs(z["e"]).max(0), rtol=1e-14)
+    # e is formed during the solve from the unrounded states: one ulp of theta (~3 rad) apart
+    np.testing.assert_allclose(z["e"], z["theta_a"] - z["theta"], rtol=0, atol=4 * 2.0**-52 * 8)
     assert s["within_bounds"] and max(s["max_abs_e"]) <= s["bound_e"]
     assert s["beta_required"] < s["beta"]
 

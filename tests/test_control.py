@@ -251,7 +251,7 @@ def test_quadratic_lyapunov_hand_derivation(rng, n):
             b_hand = -(a1 * e + a12 * thetadot) @ thetadot - alpha_used * Vhand
             np.testing.assert_allclose(np.asarray(A), A_hand, rtol=1e-13, atol=1e-13)
             np.testing.assert_allclose(float(b), b_hand, rtol=1e-12, atol=1e-12 * (1 + abs(Vhand)))
-            # a2 V = |A|^2/2 + c|e|^2/2 (NOTES.md, the singular manifold)
+            # a2 V = |A|^2/2 + c|e|^2/2 (docs/paper-notes.md, 'The singular manifold')
             np.testing.assert_allclose(a2 * v, 0.5 * A_hand @ A_hand + 0.5 * c * e @ e, rtol=1e-12)
             np.testing.assert_allclose(float(V.c), c, rtol=1e-14)
 

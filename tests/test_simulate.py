@@ -81,7 +81,7 @@ def rodas4_run(paper):
 
 
 # --------------------------------------------------------------------------------------------
-# The start state: the static equilibrium (NOTES.md, "the start state")
+# The start state: the static equilibrium (docs/paper-notes.md, "The start state")
 # --------------------------------------------------------------------------------------------
 
 
@@ -206,7 +206,7 @@ def test_before_crossing_matches_tight_explicit_solve(paper, default_run, tight_
     ts = jnp.asarray(np.asarray(default_run.t)[:61])  # 0 ... 0.6 s
     assert abs(float(ts[-1]) - 0.6) < 1e-12
     sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(px.NominalVectorField(p, ctrl)), diffrax.Dopri8(), 0.0, 0.6, 1e-4,
+        diffrax.ODETerm(px.NominalLoop(p, ctrl)), diffrax.Dopri8(), 0.0, 0.6, 1e-4,
         (th0, jnp.zeros(10)), saveat=diffrax.SaveAt(ts=ts),
         stepsize_controller=diffrax.PIDController(rtol=1e-12, atol=1e-12), max_steps=100_000,
     )  # fmt: skip
@@ -266,7 +266,8 @@ def test_grazes_singular_manifold(tight_runs, case):
     ratio = np.asarray(res.norm_A_steps) ** 2 / (2 * GAINS["a2"] * np.asarray(res.V_steps))
     assert ratio.min() < 1e-6
     first = t[np.argmax(ratio < 1e-6)]
-    # measured: 0.6507 (i), 0.6481 (ii), 0.6354 (iii); NOTES: t* ≈ 0.642, 0.642, 0.635
+    # measured: 0.6507 (i), 0.6481 (ii), 0.6354 (iii); from θ = 0: 0.641, 0.641, 0.634, matching
+    # the independent solves' 0.642, 0.642, 0.635 (docs/paper-notes.md, 'The start state')
     assert 0.6 <= first <= 0.7, first
     # at t = 0 the state is far from it (θ̇ = 0: |A|² / (2 a2 V) = a12² / (a1 a2) = 1/4)
     r0 = float(res.norm_A[0]) ** 2 / (2 * GAINS["a2"] * float(res.V[0]))
@@ -308,5 +309,5 @@ def test_max_steps_failure(paper):
     with pytest.raises(px.SimulationError, match="max_steps"):
         px.simulate(p, c, th0, **kw)
     res = px.simulate(p, c, th0, throw=False, **kw)
-    assert res.success is False
+    assert not bool(res.success)
     assert "max" in res.message.lower()

@@ -13,7 +13,6 @@ import pytest
 import pendax as px
 
 HERE = Path(__file__).parent
-NO_EIGEN = "--xla_cpu_multi_thread_eigen=false"
 KEYS = (
     "max_abs_e",
     "max_abs_edot",
@@ -117,15 +116,15 @@ def test_results_do_not_depend_on_devices_or_processes(tmp_path):
     one = tmp_path / "one.npz"
     two_dev = tmp_path / "two_dev.npz"
     two_proc = tmp_path / "two_proc.npz"
-    r = _worker(one, env={"XLA_FLAGS": NO_EIGEN})
+    r = _worker(one, env={})
     assert r.returncode == 0, r.stderr[-2000:]
-    r = _worker(two_dev, env={"XLA_FLAGS": NO_EIGEN + " --xla_force_host_platform_device_count=2"})
+    r = _worker(two_dev, env={"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
     assert r.returncode == 0, r.stderr[-2000:]
     port = _free_port()
     procs = [
         subprocess.Popen(
             [sys.executable, str(HERE / "sweep_worker.py"), str(two_proc), str(i), "2", str(port)],
-            env={**os.environ, "XLA_FLAGS": NO_EIGEN},
+            env=dict(os.environ),
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,
@@ -208,7 +207,7 @@ def test_peak_memory_does_not_grow_with_samples():
     rss = {}
     for n in (8, 256):
         r = subprocess.run([sys.executable, "-c", _MEMORY_SCRIPT, str(n)], capture_output=True, text=True,
-                           timeout=600, env={**os.environ, "XLA_FLAGS": NO_EIGEN})  # fmt: skip
+                           timeout=600, env=dict(os.environ))  # fmt: skip
         assert r.returncode == 0, r.stderr[-2000:]
         rss[n] = int(r.stdout.split("MAXRSS")[-1])
     assert rss[256] <= 1.1 * rss[8], rss

@@ -12,7 +12,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from pendax import _tuning as tu
+import pendax as tu
+from pendax._tuning import _check_iteration
 
 N, T = 3, 0.5  # before the A = 0 grazing (t* ~ 0.64 s): the trajectory is smooth
 # AD vs central FD, relative (the bound). Measured: nominal ~1e-8, uncertain <= 8e-6.
@@ -180,7 +181,7 @@ def test_failed_solve_is_rejected():
     _, aux = J(tu.GainMap().to_z({}))
     assert not bool(aux["ok"])
     with pytest.raises(tu.TuningError, match="solve failed"):
-        tu._check_iteration(0, 1.0, aux, None, tu.GainMap().to_gains(tu.GainMap().to_z({})), [])
+        _check_iteration(0, 1.0, aux, None, tu.GainMap().to_gains(tu.GainMap().to_z({})), [])
 
 
 def test_run_tuning_report_writes_files(tmp_path):

@@ -19,15 +19,12 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import diffrax
-import equinox as eqx
 import jax
 import jax.flatten_util as jfu
 import jax.numpy as jnp
-import jax.scipy.linalg as jsl
 import jax.tree_util as jtu
+import lineax as lx
 import numpy as np
-
-from .. import _linalg
 
 if TYPE_CHECKING:
     from typing import ClassVar as AbstractClassVar
@@ -220,8 +217,8 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
 
     Per step: one `jax.jacfwd` of the vector field w.r.t. the (ravelled) state at fixed $t$
     and one JVP in $t$ for $\partial f/\partial t$ (so parts that depend on $t$ alone, such as
-    an interpolated reference trajectory, are differentiated once, not $n + 1$ times); one LU factorisation
-    (`jax.scipy.linalg.lu_factor`) of $I/\gamma - hJ$ reused by all stages; and `s`
+    an interpolated reference trajectory, are differentiated once, not $n + 1$ times); one factorisation
+    (`linear_solver.init`) of $I/\gamma - hJ$ reused by all stages; and `s`
     right-hand-side evaluations (`s` = number of stages; the first one is the primal of the
     Jacobian pass). The error estimate is the difference to the embedded method. Non-finite
     stage values give `y_error = inf` (the adaptive controller rejects the step) and
@@ -230,13 +227,16 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
     Only ODEs (`diffrax.ODETerm`, or any term whose `vf_prod` is linear in `dt`) are
     supported; `y` may be any PyTree of floating arrays.
 
-    `linear_solver="lapack"` (default) uses LAPACK's LU; `"xla"` uses pendax's plain-XLA LU
-    (`pendax._linalg`), for solves that are `vmap`ped: jaxlib 0.10's batched LAPACK kernels can
-    deadlock XLA's CPU thread pool (the sweeps and robust tuning use it).
+    **Arguments:**
+
+    - `linear_solver`: a `lineax.AbstractLinearSolver` for the stage systems
+      $(I/\gamma - hJ)U_i = r_i$, as for diffrax's implicit solvers. It is initialised (the
+      factorisation) once per step and reused by every stage; default `lineax.LU()` (LAPACK
+      `getrf`/`getrs`, batched by `vmap`).
     """
 
     tableau: AbstractClassVar[RosenbrockTableau]
-    linear_solver: str = eqx.field(static=True, default="lapack")
+    linear_solver: lx.AbstractLinearSolver = lx.LU()
     term_structure: ClassVar = diffrax.AbstractTerm
     interpolation_cls: ClassVar[Callable[..., RosenbrockInterpolation]] = RosenbrockInterpolation
 
@@ -279,14 +279,15 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
         g0, g_t = jax.jvp(lambda t: g(t, y0_flat), (t0,), (jnp.ones_like(t0),))
         g_y = jax.jacfwd(lambda y: g(t0, y))(y0_flat)
         w = jnp.eye(n, dtype=dtype) / tab.gamma - g_y
-        if self.linear_solver == "lapack":
-            lu_piv = jsl.lu_factor(w)
-            solve = lambda r: jsl.lu_solve(lu_piv, r)
-        else:
-            # One LU per step; its inverse (n solves at once) turns each stage solve into a
-            # matvec, far cheaper than 2n sequential substitution steps per stage.
-            w_inv = _linalg.lu_solve(_linalg.lu_factor(w), jnp.eye(n, dtype=dtype))
-            solve = lambda r: w_inv @ r
+        # The operator's vector structure is the state's own (inside a `shard_map`ped sweep it
+        # carries the mesh's sharding, which `MatrixLinearOperator` lacks, and `lx.linear_solve`
+        # would reject); `init` factorises once per step, `compute` solves each stage, and JAX
+        # differentiates both directly.
+        operator = lx.PyTreeLinearOperator(w, jax.eval_shape(lambda: y0_flat))
+        lin_state = self.linear_solver.init(operator, options={})
+
+        def solve(r):
+            return self.linear_solver.compute(lin_state, r, {})[0]
 
         ks = []
         for i in range(s):

@@ -1,0 +1,287 @@
+r"""The closed loops of Sects. 3–4 as diffrax vector fields, and the one solve that runs them.
+
+Three loops, each one `eqx.Module` holding the systems and controllers (a pytree, so new
+parameter values do not recompile), callable as a diffrax vector field `f(t, y, args)`, with
+`observe(t, y, args)` — the diagnostics to save *during* the solve through
+`diffrax.SubSaveAt(fn=loop.observe)`, never recomputed afterwards:
+
+- `NominalLoop`: $M\ddot\theta = Q + Q^C$ (Eq. 29 with Eqs. 34/36), $y = (\theta, \dot\theta)$;
+- `CoupledLoop`: nominal and actual systems together (Eqs. 46–47),
+  $y = (\theta, \dot\theta, \theta_a, \dot\theta_a)$, $Q^C$ from the nominal state applied to both
+  and $Q^u$ (Eq. 44) to the actual one. The state is the *actual* one, not the error: the error
+  formulation loses the tracking error ($\approx 10^{-10}$) to cancellation in a coupled solve;
+- `TrackingErrorLoop`: the tracking error $(e_a, \dot e_a)$ of one actual system against a
+  nominal run solved beforehand with dense output (Eqs. 46–47, 60) — the sweeps' form, which
+  keeps the error's ~1e-10 digits because the nominal is fixed.
+
+With `integrals=True` the nominal and coupled loops carry the running integrals of the tuning
+objectives as extra states, $y = (y_{loop}, I)$: $\dot I = (\|Q^C\|^2, tV)$, and for the
+coupled loop also $(\|e_a\|^2, \|Q^u\|^2)$ — exact to the solver's tolerance, not quadratures.
+
+Both stiff loops (the nominal one as it converges, the Jacobian growing like $1/|A|$; the
+coupled one from $t = 0$, $\beta/\varepsilon = 10^9$) are solved by `solve_loop`, the one
+`diffrax.diffeqsolve` of pendax, with the linearly-implicit `Rodas5P` by default.
+"""
+
+from __future__ import annotations
+
+import diffrax
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from ._control import LyapunovController, SlidingModeController
+from ._dynamics import forward_dynamics
+from ._pendulum import Pendulum
+from ._robust import beta_required
+from ._solver import AbstractRosenbrock, Rodas5P, rosenbrock_stats
+
+__all__ = [
+    "NominalLoop",
+    "CoupledLoop",
+    "TrackingErrorLoop",
+    "SimulationError",
+    "FAILURE_HINTS",
+    "solve_loop",
+    "solver_stats",
+    "raise_on_failure",
+]
+
+
+class NominalLoop(eqx.Module):
+    r"""The nominal closed loop $\dot y = (\dot\theta, M^{-1}(Q + Q^C))$ (Eq. 29 with Eq. 34/36).
+
+    **Fields:** `p` (the `Pendulum`), `controller` (a `LyapunovController`), `integrals`
+    (static; carry $I = \int(\|Q^C\|^2, tV)\,dt$ as a second state, module docstring).
+    """
+
+    p: Pendulum
+    controller: LyapunovController
+    integrals: bool = eqx.field(static=True, default=False)
+
+    def _state(self, y):
+        return y[0] if self.integrals else y
+
+    def __call__(self, t, y, args):
+        theta, thetadot = self._state(y)
+        d = self.controller.diagnostics(self.p, theta, thetadot)
+        rates = (thetadot, d.thetadd)
+        if not self.integrals:
+            return rates
+        return rates, jnp.stack([d.Q_c @ d.Q_c, t * d.V])
+
+    def observe(self, t, y, args) -> dict[str, Array]:
+        """`theta`, `thetadot`, `Q_c`, `V`, `norm_A`, `lam`, `residual` ($A\\ddot\\theta - b$)."""
+        theta, thetadot = self._state(y)
+        d = self.controller.diagnostics(self.p, theta, thetadot)
+        return dict(
+            theta=theta, thetadot=thetadot, Q_c=d.Q_c, V=d.V, norm_A=d.norm_A, lam=d.lam,
+            residual=d.residual,
+        )  # fmt: skip
+
+    def observe_manifold(self, t, y, args) -> dict[str, Array]:
+        """`norm_A` and `V` alone (for saving at every step: the minimum of |A| is sharp)."""
+        theta, thetadot = self._state(y)
+        d = self.controller.diagnostics(self.p, theta, thetadot)
+        return dict(norm_A=d.norm_A, V=d.V)
+
+
+def _sliding_gain(smc: SlidingModeController | None):
+    return 10.0 if smc is None else smc.k
+
+
+class CoupledLoop(eqx.Module):
+    r"""Nominal and actual systems together (Eqs. 46–47),
+    $y = (\theta, \dot\theta, \theta_a, \dot\theta_a)$.
+
+    **Fields:** `p`, `p_actual` (nominal and actual `Pendulum`), `controller` (nominal
+    `LyapunovController`: $Q^C$ from the nominal state, applied to both), `smc` (the add-on
+    $Q^u = -\beta s/\varepsilon$ on the actual system, or None), `integrals` (static; module
+    docstring), `certificate` (static; `observe` also evaluates the right side of Eq. 53).
+    """
+
+    p: Pendulum
+    p_actual: Pendulum
+    controller: LyapunovController
+    smc: SlidingModeController | None
+    integrals: bool = eqx.field(static=True, default=False)
+    certificate: bool = eqx.field(static=True, default=True)
+
+    def _state(self, y):
+        return y[0] if self.integrals else y
+
+    def _forces(self, y):
+        theta, thetadot, theta_a, thetadot_a = self._state(y)
+        d = self.controller.diagnostics(self.p, theta, thetadot)
+        e, edot = theta_a - theta, thetadot_a - thetadot
+        q_u = jnp.zeros_like(e) if self.smc is None else self.smc(e, edot)
+        return d, e, edot, q_u
+
+    def __call__(self, t, y, args):
+        theta, thetadot, theta_a, thetadot_a = self._state(y)
+        d, e, edot, q_u = self._forces(y)
+        thetadd_a = forward_dynamics(self.p_actual, theta_a, thetadot_a, d.Q_c + q_u)
+        rates = (thetadot, d.thetadd, thetadot_a, thetadd_a)
+        if not self.integrals:
+            return rates
+        return rates, jnp.stack([d.Q_c @ d.Q_c, t * d.V, e @ e, q_u @ q_u])
+
+    def observe(self, t, y, args) -> dict[str, Array]:
+        """Nominal `theta`, `thetadot`, actual `theta_a`, `thetadot_a`, errors `e`, `edot`
+        (Eq. 39), `s` (Eq. 40), `Q_c`, `Q_u` (Eq. 44), `V`, `V_a` (V of the actual state,
+        Remark 4), `norm_A` and, with `certificate`, `beta_required` (Eq. 53's right side)."""
+        theta, thetadot, theta_a, thetadot_a = self._state(y)
+        d, e, edot, q_u = self._forces(y)
+        out = dict(
+            theta=theta, thetadot=thetadot, theta_a=theta_a, thetadot_a=thetadot_a, e=e,
+            edot=edot, s=edot + _sliding_gain(self.smc) * e, Q_c=d.Q_c, Q_u=q_u, V=d.V,
+            V_a=self.controller.V(theta_a, thetadot_a), norm_A=d.norm_A,
+        )  # fmt: skip
+        if self.certificate:
+            out["beta_required"] = beta_required(
+                self.p, self.p_actual, _sliding_gain(self.smc), d.Q_c, theta, thetadot, theta_a,
+                thetadot_a,
+            )  # fmt: skip
+        return out
+
+
+TRACKING_STATS = ("max_abs_e", "max_abs_edot", "max_norm_s", "peak_abs_Qu", "beta_required")
+"""What `TrackingErrorLoop.observe` returns at each step, in this order."""
+
+
+class TrackingErrorLoop(eqx.Module):
+    r"""Tracking-error dynamics of one actual system against a fixed nominal run,
+    $y = (e_a, \dot e_a)$:
+    $\ddot e_a = M_a^{-1}(Q_a + Q^C + Q^u) - M^{-1}(Q + Q^C)$ at $\theta_a = \theta(t) + e_a$,
+    with the nominal state $\theta(t)$ from `nominal` (a `diffrax.Solution` of `NominalLoop`
+    with dense output).
+    """
+
+    nominal: diffrax.Solution
+    p: Pendulum
+    p_actual: Pendulum
+    controller: LyapunovController
+    smc: SlidingModeController
+
+    def __call__(self, t, y, args):
+        theta, thetadot = self.nominal.evaluate(t)
+        e, edot = y
+        d = self.controller.diagnostics(self.p, theta, thetadot)
+        tau = d.Q_c + self.smc(e, edot)
+        return edot, forward_dynamics(self.p_actual, theta + e, thetadot + edot, tau) - d.thetadd
+
+    def observe(self, t, y, args) -> Float[Array, " 5"]:
+        """The `TRACKING_STATS` at `(t, y)`: max |e_a|, max |ė_a|, ‖s‖, max |Q^u| and the
+        right side of Eq. (53)."""
+        theta, thetadot = self.nominal.evaluate(t)
+        e, edot = y
+        q_c = self.controller(self.p, theta, thetadot)
+        q_u = self.smc(e, edot)
+        beta = beta_required(
+            self.p, self.p_actual, self.smc.k, q_c, theta, thetadot, theta + e, thetadot + edot
+        )
+        return jnp.stack([
+            jnp.max(jnp.abs(e)), jnp.max(jnp.abs(edot)),
+            jnp.linalg.norm(self.smc.sliding_variable(e, edot)), jnp.max(jnp.abs(q_u)), beta,
+        ])  # fmt: skip
+
+
+def solve_loop(
+    loop,
+    y0,
+    t1: float,
+    *,
+    saveat: diffrax.SaveAt,
+    solver: diffrax.AbstractSolver | None = None,
+    rtol: float = 1e-7,
+    atol: float = 1e-9,
+    dtmax: float | None = None,
+    stepsize_controller: diffrax.AbstractStepSizeController | None = None,
+    dt0: float | None = 1e-4,
+    max_steps: int = 200_000,
+    adjoint: diffrax.AbstractAdjoint | None = None,
+    progress: bool = False,
+) -> diffrax.Solution:
+    r"""Solve a closed loop over $[0, t_1]$: the one `diffrax.diffeqsolve` of pendax.
+
+    Pure and traceable (jit, vmap, grad); never raises on a failed solve (`throw=False`:
+    read `sol.result`, or call `raise_on_failure`).
+
+    **Arguments:**
+
+    - `loop`: a vector field `f(t, y, args)` (`NominalLoop`, `CoupledLoop`, `TrackingErrorLoop`).
+    - `y0`: the initial state, a pytree like the loop's `y`.
+    - `t1`: the horizon (s).
+    - `saveat`: a `diffrax.SaveAt`; save the diagnostics during the solve with
+      `diffrax.SubSaveAt(ts=..., fn=loop.observe)`.
+    - `solver`: default `Rodas5P()` (stiff, exact Jacobian).
+    - `rtol`, `atol`, `dtmax`: of the default `diffrax.PIDController`; or a whole
+      `stepsize_controller`.
+    - `dt0`, `max_steps`: the first step and the step budget.
+    - `adjoint`: default `diffrax.RecursiveCheckpointAdjoint()`; `diffrax.ForwardMode()` for
+      forward-mode gradients.
+    - `progress`: diffrax's `TqdmProgressMeter` on the step loop.
+
+    **Returns:** the `diffrax.Solution`.
+    """
+    return diffrax.diffeqsolve(
+        diffrax.ODETerm(loop),
+        Rodas5P() if solver is None else solver,
+        0.0,
+        t1,
+        dt0,
+        y0,
+        saveat=saveat,
+        stepsize_controller=stepsize_controller
+        or diffrax.PIDController(rtol=rtol, atol=atol, dtmax=dtmax),
+        adjoint=adjoint or diffrax.RecursiveCheckpointAdjoint(),
+        max_steps=max_steps,
+        throw=False,
+        progress_meter=diffrax.TqdmProgressMeter() if progress else diffrax.NoProgressMeter(),
+    )
+
+
+def solver_stats(solver: diffrax.AbstractSolver, sol: diffrax.Solution) -> dict[str, Array]:
+    """Work counters of a solve (arrays; batched under `vmap`): `steps`, `steps_accepted`,
+    `steps_rejected` and, for a Rosenbrock solver, `rhs_evaluations`, `jacobian_evaluations`,
+    `lu_factorisations` (`rosenbrock_stats`)."""
+    if isinstance(solver, AbstractRosenbrock):
+        return rosenbrock_stats(solver, sol)
+    st = sol.stats
+    return dict(
+        steps=st["num_steps"],
+        steps_accepted=st["num_accepted_steps"],
+        steps_rejected=st["num_rejected_steps"],
+    )
+
+
+class SimulationError(RuntimeError):
+    """A closed-loop solve failed; the message says why and what to try."""
+
+
+FAILURE_HINTS = (
+    (diffrax.RESULTS.max_steps_reached, "increase `max_steps`, or loosen rtol/atol"),
+    (
+        diffrax.RESULTS.dt_min_reached,
+        "the step size collapsed: the closed loop may be singular here (A = 0); increase the "
+        "controller's `delta`, or loosen rtol/atol",
+    ),
+    (
+        diffrax.RESULTS.singular,
+        "a stage solve was non-finite; check the parameters and the initial state, or "
+        "increase the controller's `delta`",
+    ),
+)
+"""What to try for each way a closed-loop solve fails: (diffrax `RESULTS` member, hint)."""
+
+_DEFAULT_HINT = "try a smaller rtol/atol, a larger max_steps, or another solver"
+
+
+def raise_on_failure(result: diffrax.RESULTS, what: str) -> None:
+    """Raise `SimulationError` naming `what`, diffrax's reason and a hint, unless `result` is
+    `RESULTS.successful` (a concrete, unbatched result)."""
+    if bool(result == diffrax.RESULTS.successful):
+        return
+    hint = next((h for r, h in FAILURE_HINTS if bool(result == r)), _DEFAULT_HINT)
+    reason = str(diffrax.RESULTS[result]).strip() or "unsuccessful"
+    raise SimulationError(f"{what} failed: {reason} Hint: {hint}.")

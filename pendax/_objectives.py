@@ -1,0 +1,400 @@
+r"""Differentiable tuning objectives: the closed-loop runs and the terms computed from them.
+
+The gains (`pendax._gains`) are those of the quadratic Lyapunov function (Eq. 35, corrected cross term),
+$a_1, a_2, a_{12}$ and the decay rate $\alpha$ (tied to $2a_{12}/a_2$ by default), and of the
+sliding-mode add-on (Eqs. 40, 44), $k, \varepsilon, \beta$. Every objective below is a
+differentiable function of the gains through an implicit (Rosenbrock, `Rodas5P`) solve of the
+closed loop over a horizon $[0, T]$.
+
+**Objectives** (`OBJECTIVE_TERMS`; an objective is a weighted sum of terms, optionally each
+divided by its value at the initial gains, `normalize=True`):
+
+- `"effort"`: $\int_0^T \|Q^C\|^2\,dt$ (the nominal control effort);
+- `"peak"`: the smooth maximum $\frac1\kappa\log\sum_{j,i} e^{\kappa|Q^C_i(t_j)|}$ over the saved
+  grid $t_j$ and the bodies $i$ (an upper bound of $\max|Q^C|$, within $\log(N)/\kappa$;
+  `kappa_peak`, 1/(N m), default 1);
+- `"settle"`: $\int_0^T t\,V\,dt$ (time-weighted Lyapunov value: rewards early convergence);
+- `"terminal"`: $\|\theta(T) - \theta^{final}\|^2$;
+- `"singular"`: $-\operatorname{softmin}_\kappa r(t_j)$ with
+  $r = |A|^2/(2a_2V) = 1 - c|e|^2/(2a_2V) \in [0, 1]$, the scale-free distance from the
+  singular manifold $A = 0$ (docs/paper-notes.md, 'The singular manifold': $a_2V = \frac12|A|^2 + \frac12c|e|^2$), and
+  $\operatorname{softmin}_\kappa r = -\frac1\kappa\log\frac1N\sum_j e^{-\kappa r(t_j)}$
+  (`kappa_singular`, default 50). The mean inside the log makes it also count *how long* the
+  run stays near $A = 0$, which gives a useful gradient even while the run slides along it;
+- uncertain system only (`uncertain=True`): `"track"` $\int_0^T\|e_a\|^2dt$ and
+  `"Qu"` $\int_0^T\|Q^u\|^2dt$ (Eqs. 39, 44);
+- any user function `extra(traj, gains) -> scalar` of the `Trajectory` and the gains dict
+  (added to the weighted sum; it must be JAX-traceable).
+
+The integrals are not quadratures: the state is augmented with the running integrals, so
+they are exact to the solver's tolerance. The smooth max/min use the saved grid
+(`n_save` points, default 301 over $[0, T]$).
+
+**Gradients** go through the solver's internal numerics ("discretise then optimise"; the
+step-size choice is not differentiated, as in diffrax). The default reverse mode uses
+`diffrax.RecursiveCheckpointAdjoint`: for one system it keeps one checkpoint per step (up to
+4,096, a few kB each; `checkpoints=`), so the backward pass recomputes each step once; for a
+batch, a logarithmic number (diffrax's default), so memory stays small over many samples. It
+works with any diffrax solver, the Rosenbrock ones included (`BacksolveAdjoint` would
+integrate an adjoint ODE backwards through the stiff, nearly singular closed loop, which is
+both inexact and unstable here). `mode="forward"` uses `diffrax.ForwardMode` and
+`jax.jacfwd`: one tangent per tuned gain, cheaper for a handful of gains and no
+checkpointing at all.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from ._closed_loop import CoupledLoop, NominalLoop, solve_loop
+from ._gains import GAIN_NAMES, GainMap, controllers
+from ._paper import paper_case
+from ._pendulum import Pendulum
+from ._uncertainty import sample_actual_pendulums
+
+__all__ = [
+    "OBJECTIVE_TERMS",
+    "UNCERTAIN_TERMS",
+    "TuningProblem",
+    "Trajectory",
+    "make_problem",
+    "trajectory",
+    "objective_terms",
+    "check_weights",
+    "make_objective",
+    "value_and_grad",
+]
+
+OBJECTIVE_TERMS = ("effort", "peak", "settle", "terminal", "singular", "track", "Qu")
+"""The built-in objective terms (module docstring)."""
+
+UNCERTAIN_TERMS = ("track", "Qu")
+
+
+class TuningProblem(eqx.Module):
+    """What is solved for each gain value: the nominal pendulum `p`, the actual one(s)
+    `p_actual` (uncertain only; a batch of pendulums with a leading axis for robust tuning,
+    see `sample_actual_pendulums`), the start `theta0` at rest, the target `theta_f`, the
+    horizon `t1`, the save grid `ts`, the A = 0 guard `delta`, tolerances, `max_steps`,
+    the first step `dt0`, the gradient `mode` ("reverse" or "forward") and, for reverse mode,
+    the number of step-loop `checkpoints` (None: diffrax's logarithmic default)."""
+
+    p: Pendulum
+    p_actual: Pendulum | None
+    theta0: Float[Array, " n"]
+    theta_f: Float[Array, " n"]
+    ts: Float[Array, " T"]
+    delta: Float[Array, ""]
+    t1: float = eqx.field(static=True)
+    uncertain: bool = eqx.field(static=True)
+    batched: bool = eqx.field(static=True)
+    rtol: float = eqx.field(static=True)
+    atol: float = eqx.field(static=True)
+    max_steps: int = eqx.field(static=True)
+    dt0: float = eqx.field(static=True)
+    mode: str = eqx.field(static=True)
+    kappa_peak: float = eqx.field(static=True)
+    kappa_singular: float = eqx.field(static=True)
+    checkpoints: int | None = eqx.field(static=True, default=None)
+
+
+def make_problem(
+    case: str = "i",
+    n: int = 10,
+    t1: float = 2.0,
+    *,
+    uncertain: bool = False,
+    p_actual: Pendulum | None = None,
+    samples: int = 0,
+    seed: int = 0,
+    n_save: int = 301,
+    rtol: float | None = None,
+    atol: float | None = None,
+    max_steps: int = 20_000,
+    dt0: float | None = None,
+    delta: float | None = None,
+    mode: str = "reverse",
+    kappa_peak: float = 1.0,
+    kappa_singular: float = 50.0,
+    checkpoints: int | None | str = "auto",
+) -> TuningProblem:
+    """A `TuningProblem` for the paper's case `case` with `n` bodies over [0, `t1`].
+
+    `uncertain=True` solves the coupled nominal + actual system (Eqs. 46–47) with the paper's
+    actual densities, or `p_actual`, or (`samples > 0`) a batch of `samples` random ones
+    (`sample_actual_pendulums`, robust tuning: the objective is the batch mean). Defaults:
+    the paper's tolerances (rtol 1e-7; atol 1e-9 nominal, 1e-10 uncertain). `checkpoints`
+    (reverse mode): `"auto"` (one per step up to 4,096 for a single system, diffrax's
+    logarithmic default for a batch), an integer, or None (diffrax's default).
+    """
+    if mode not in ("reverse", "forward"):
+        raise ValueError(f"mode: must be 'reverse' or 'forward', got {mode!r}.")
+    if not (np.isfinite(t1) and t1 > 0):
+        raise ValueError(f"t1: must be positive, got {t1}.")
+    pc = paper_case(case, n=n)
+    batched = False
+    if uncertain:
+        if samples > 0:
+            p_actual = sample_actual_pendulums(n, samples, seed)
+            batched = True
+        elif p_actual is None:
+            p_actual = pc.p_actual
+    else:
+        p_actual = None
+    return TuningProblem(
+        p=pc.p,
+        p_actual=p_actual,
+        theta0=pc.theta0,
+        theta_f=jnp.full((n,), pc.theta_final),
+        ts=jnp.linspace(0.0, t1, n_save),
+        delta=jnp.asarray(pc.controller.delta if delta is None else delta, jnp.float64),
+        t1=float(t1),
+        uncertain=bool(uncertain),
+        batched=batched,
+        rtol=float(rtol if rtol is not None else pc.rtol),
+        atol=float(atol if atol is not None else (pc.atol_uncertain if uncertain else pc.atol)),
+        max_steps=int(max_steps),
+        dt0=float(dt0 if dt0 is not None else (1e-6 if uncertain else 1e-4)),
+        mode=mode,
+        kappa_peak=float(kappa_peak),
+        kappa_singular=float(kappa_singular),
+        checkpoints=_checkpoints(checkpoints, batched, max_steps),
+    )
+
+
+def _checkpoints(checkpoints, batched: bool, max_steps: int) -> int | None:
+    """ "auto": one checkpoint per step up to 4,096 for a single system (a few kB each: the
+    backward pass then recomputes every step once instead of O(log n) times), diffrax's
+    logarithmic default for a batch (memory × samples)."""
+    if checkpoints == "auto":
+        return None if batched else min(int(max_steps), 4096)
+    ok = checkpoints is None or (
+        isinstance(checkpoints, (int, np.integer)) and not isinstance(checkpoints, bool)
+        and checkpoints >= 1
+    )  # fmt: skip
+    if not ok:
+        raise ValueError(
+            f"checkpoints: must be a positive integer, None or 'auto', got {checkpoints!r}."
+        )
+    return None if checkpoints is None else int(checkpoints)
+
+
+class Trajectory(eqx.Module):
+    """A differentiable run: `ts`; nominal `theta`, `thetadot` `(T, n)`, `Q_c`, `V`, `r`
+    ($|A|^2/(2a_2V)$); uncertain runs also `e` ($\\theta_a - \\theta$), `edot`, `Q_u`; `integrals`
+    (dict: `effort`, `settle`[, `track`, `Qu`] over [0, T]); `theta_T` (θ at T); `num_steps`;
+    `ok` (the solve succeeded)."""
+
+    ts: Array
+    theta: Array
+    thetadot: Array
+    Q_c: Array
+    V: Array
+    r: Array
+    e: Array | None
+    edot: Array | None
+    Q_u: Array | None
+    integrals: dict
+    theta_T: Array
+    num_steps: Array
+    ok: Array
+
+
+def _adjoint(problem: TuningProblem):
+    if problem.mode == "forward":
+        return diffrax.ForwardMode()
+    return diffrax.RecursiveCheckpointAdjoint(checkpoints=problem.checkpoints)
+
+
+def _solve_one(gains, problem: TuningProblem, p_actual) -> Trajectory:
+    ctrl, smc = controllers(gains, problem.theta_f, problem.delta)
+    z = jnp.zeros(problem.p.n)
+    if problem.uncertain:
+        loop = CoupledLoop(problem.p, p_actual, ctrl, smc, integrals=True, certificate=False)
+        y0 = ((problem.theta0, z, problem.theta0, z), jnp.zeros(4))
+    else:
+        loop = NominalLoop(problem.p, ctrl, integrals=True)
+        y0 = ((problem.theta0, z), jnp.zeros(2))
+    saveat = diffrax.SaveAt(
+        subs=[diffrax.SubSaveAt(ts=problem.ts, fn=loop.observe), diffrax.SubSaveAt(t1=True)]
+    )
+    sol = solve_loop(
+        loop, y0, problem.t1, saveat=saveat, rtol=problem.rtol, atol=problem.atol,
+        dt0=problem.dt0, max_steps=problem.max_steps, adjoint=_adjoint(problem),
+    )  # fmt: skip
+    obs, (state_T, I) = sol.ys[0], sol.ys[1]
+    I = I[-1]
+    r = obs["norm_A"] ** 2 / (2 * gains["a2"] * obs["V"])
+    integrals = {"effort": I[0], "settle": I[1]}
+    e = edot = qu = None
+    if problem.uncertain:
+        e, edot, qu = obs["e"], obs["edot"], obs["Q_u"]
+        integrals.update(track=I[2], Qu=I[3])
+    ok = sol.result == diffrax.RESULTS.successful
+    return Trajectory(
+        problem.ts, obs["theta"], obs["thetadot"], obs["Q_c"], obs["V"], r, e, edot, qu,
+        integrals, state_T[0][-1], sol.stats["num_steps"], ok,
+    )  # fmt: skip
+
+
+def trajectory(gains: Mapping[str, Array], problem: TuningProblem) -> Trajectory:
+    """The (differentiable) run for `gains` (dict over `GAIN_NAMES`). For a batched
+    `problem.p_actual` every leaf has a leading batch axis (vmap over the actual systems)."""
+    if problem.batched:
+        return jax.vmap(lambda pa: _solve_one(gains, problem, pa))(problem.p_actual)
+    return _solve_one(gains, problem, problem.p_actual)
+
+
+def _smooth_max(x, kappa):
+    m = jax.lax.stop_gradient(jnp.max(x))
+    return m + jnp.log(jnp.sum(jnp.exp(kappa * (x - m)))) / kappa
+
+
+def _smooth_min_mean(x, kappa):
+    m = jax.lax.stop_gradient(jnp.min(x))
+    return m - jnp.log(jnp.mean(jnp.exp(-kappa * (x - m)))) / kappa
+
+
+def objective_terms(traj: Trajectory, problem: TuningProblem) -> dict[str, Array]:
+    """Every built-in term (module docstring) of one (unbatched) `Trajectory`."""
+    ef = traj.theta_T - problem.theta_f
+    out = {
+        "effort": traj.integrals["effort"],
+        "peak": _smooth_max(jnp.abs(traj.Q_c), problem.kappa_peak),
+        "settle": traj.integrals["settle"],
+        "terminal": ef @ ef,
+        "singular": -_smooth_min_mean(jnp.clip(traj.r, 0.0, 1.0), problem.kappa_singular),
+    }
+    if problem.uncertain:
+        out["track"] = traj.integrals["track"]
+        out["Qu"] = traj.integrals["Qu"]
+    return out
+
+
+def check_weights(weights, problem):
+    if not weights:
+        raise ValueError("weights: give at least one objective term.")
+    for k, v in weights.items():
+        if k not in OBJECTIVE_TERMS:
+            raise ValueError(f"weights: unknown term {k!r}; known: {OBJECTIVE_TERMS}.")
+        if k in UNCERTAIN_TERMS and not problem.uncertain:
+            raise ValueError(f"weights: term {k!r} needs an uncertain problem (uncertain=True).")
+        if not np.isfinite(float(v)):
+            raise ValueError(f"weights: {k!r} must be finite, got {v}.")
+
+
+def _term_names(problem):
+    return OBJECTIVE_TERMS if problem.uncertain else OBJECTIVE_TERMS[:5]
+
+
+def _objective(z, problem, gain_map, weights, scales, extra):
+    """J(z) for `weights`/`scales` given as dicts over every term of the problem (arrays, so
+    one compilation serves every weighting)."""
+
+    def one(traj):
+        terms = objective_terms(traj, problem)
+        val = sum(weights[k] * terms[k] / scales[k] for k in weights)
+        if extra is not None:
+            val = val + jnp.asarray(extra(traj, gains), jnp.float64).reshape(())
+        return val, terms
+
+    gains = gain_map.to_gains(z)
+    traj = trajectory(gains, problem)
+    if problem.batched:
+        vals, terms = jax.vmap(one)(traj)
+        val = jnp.mean(vals)
+        terms = {k: jnp.mean(v) for k, v in terms.items()}
+    else:
+        val, terms = one(traj)
+    # checks, computed in the same compiled call: V(t) = V0 exp(-alpha t), Eq. (45)
+    decay = traj.V / (traj.V[..., :1] * jnp.exp(-gains["alpha"] * traj.ts))
+    aux = dict(
+        terms=terms,
+        ok=jnp.all(traj.ok),
+        steps=jnp.mean(traj.num_steps),
+        V_decay_error=jnp.max(jnp.abs(decay - 1.0)),
+    )
+    if problem.uncertain:
+        aux["eq45_e"] = jnp.max(jnp.abs(traj.e)) * gains["k"] / gains["eps"]
+        aux["eq45_edot"] = jnp.max(jnp.abs(traj.edot)) / (2 * gains["eps"])
+    return val, aux
+
+
+_value_jit = eqx.filter_jit(_objective)
+_vg_reverse_jit = eqx.filter_jit(jax.value_and_grad(_objective, has_aux=True))
+
+
+@eqx.filter_jit
+def _vg_forward_jit(zt, zfix, problem, gain_map, weights, scales, extra):
+    def f(zt_):
+        v, aux = _objective({**zfix, **zt_}, problem, gain_map, weights, scales, extra)
+        return v, (v, aux)
+
+    g, (v, aux) = jax.jacfwd(f, has_aux=True)(zt)
+    return (v, aux), g
+
+
+def _full_weights(problem, weights, scales):
+    check_weights(weights, problem)
+    names = _term_names(problem)
+    w = {k: jnp.asarray(float(weights.get(k, 0.0))) for k in names}
+    sc = {k: jnp.asarray(float((scales or {}).get(k, 1.0))) for k in names}
+    return w, sc
+
+
+def make_objective(
+    problem: TuningProblem,
+    weights: Mapping[str, float],
+    gain_map: GainMap | None = None,
+    *,
+    scales: Mapping[str, float] | None = None,
+    extra: Callable[[Trajectory, dict], Array] | None = None,
+) -> Callable:
+    r"""`J(z) -> (value, aux)` (jitted) with
+    $J = \sum_i w_i\,\mathrm{term}_i / \mathrm{scale}_i$ (+ `extra(traj, gains)`), averaged over
+    the batch for a batched problem; `z` is a dict over `GAIN_NAMES` (`GainMap.to_z`).
+    `aux` = dict(`terms` (raw), `ok` (every solve succeeded), `steps` (mean solver steps)).
+    The pure, traceable version is `J.raw`."""
+    gain_map = gain_map or GainMap()
+    w, sc = _full_weights(problem, weights, scales)
+
+    def J(z):
+        return _value_jit(z, problem, gain_map, w, sc, extra)
+
+    J.raw = lambda z: _objective(z, problem, gain_map, w, sc, extra)
+    return J
+
+
+def value_and_grad(
+    problem: TuningProblem,
+    weights: Mapping[str, float],
+    gain_map: GainMap | None = None,
+    *,
+    scales: Mapping[str, float] | None = None,
+    extra: Callable[[Trajectory, dict], Array] | None = None,
+    names: Sequence[str] | None = None,
+) -> Callable:
+    """`z -> ((value, aux), grad)`, jitted once per problem structure (not per weighting).
+
+    `problem.mode == "reverse"`: `jax.value_and_grad` with `RecursiveCheckpointAdjoint`;
+    `grad` has every coordinate. `"forward"`: `jax.jacfwd` with `diffrax.ForwardMode`, one
+    tangent per name in `names` (default: all); `grad` has only those."""
+    gain_map = gain_map or GainMap()
+    w, sc = _full_weights(problem, weights, scales)
+    if problem.mode == "reverse":
+        return lambda z: _vg_reverse_jit(z, problem, gain_map, w, sc, extra)
+    names = tuple(names or GAIN_NAMES)
+
+    def vg(z):
+        zt = {k: z[k] for k in names}
+        zfix = {k: v for k, v in z.items() if k not in names}
+        return _vg_forward_jit(zt, zfix, problem, gain_map, w, sc, extra)
+
+    return vg
