@@ -69,6 +69,7 @@ from ._pendulum import PAPER_DENSITY as PAPER_DENSITY
 from ._pendulum import Pendulum as Pendulum
 from ._pendulum import paper_pendulum as paper_pendulum
 from ._report import PRESETS as PRESETS
+from ._report import parse_objective as parse_objective
 from ._report import run_tuning_report as run_tuning_report
 from ._robust import beta_required as beta_required
 from ._robust import propose_beta as propose_beta

@@ -50,25 +50,72 @@ class Body:
         )
 
 
-def _segments_intersect(p1, p2, q1, q2) -> bool:
-    def orient(a, b, c):
-        return np.sign((b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0]))
+def _orient(a, b, c) -> float:
+    return float(np.sign((b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])))
 
-    o1, o2 = orient(p1, p2, q1), orient(p1, p2, q2)
-    o3, o4 = orient(q1, q2, p1), orient(q1, q2, p2)
-    return bool(o1 * o2 < 0 and o3 * o4 < 0)
+
+def _on_segment(a, b, c) -> bool:
+    """c, collinear with a–b, lies on the closed segment a–b."""
+    return bool(min(a[0], b[0]) <= c[0] <= max(a[0], b[0]) and
+                min(a[1], b[1]) <= c[1] <= max(a[1], b[1]))  # fmt: skip
+
+
+def _segments_touch(p1, p2, q1, q2) -> bool:
+    """The closed segments p1–p2 and q1–q2 share a point (crossing, touching or overlapping)."""
+    o1, o2 = _orient(p1, p2, q1), _orient(p1, p2, q2)
+    o3, o4 = _orient(q1, q2, p1), _orient(q1, q2, p2)
+    if o1 * o2 < 0 and o3 * o4 < 0:
+        return True
+    return bool(
+        (o1 == 0 and _on_segment(p1, p2, q1)) or (o2 == 0 and _on_segment(p1, p2, q2))
+        or (o3 == 0 and _on_segment(q1, q2, p1)) or (o4 == 0 and _on_segment(q1, q2, p2))
+    )  # fmt: skip
 
 
 def _check_simple(v: np.ndarray) -> None:
+    """A simple polygon: no zero-length edge, no edge folding back onto the previous one, and
+    no two non-adjacent edges that cross, touch or overlap."""
     k = len(v)
+    edges = [(v[i], v[(i + 1) % k]) for i in range(k)]
+    for i, (a, b) in enumerate(edges):
+        if np.allclose(a, b, rtol=0, atol=0):
+            raise ValueError(f"vertices: vertex {i} repeats (edge {i} has zero length).")
+        c = edges[(i + 1) % k][1]
+        d1, d2 = b - a, c - b
+        if d1[0] * d2[1] - d1[1] * d2[0] == 0 and d1 @ d2 < 0:
+            raise ValueError(f"vertices: the outline folds back on itself at vertex {(i + 1) % k}.")
     for i in range(k):
         for j in range(i + 1, k):
             if j == i + 1 or (i == 0 and j == k - 1):
                 continue  # adjacent edges share a vertex
-            if _segments_intersect(v[i], v[(i + 1) % k], v[j], v[(j + 1) % k]):
+            if _segments_touch(*edges[i], *edges[j]):
                 raise ValueError(
-                    f"vertices: the polygon is not simple (edge {i} crosses edge {j})."
+                    f"vertices: the polygon is not simple (edge {i} crosses or touches edge {j})."
                 )
+
+
+def _distance_to_polygon(v: np.ndarray, q: np.ndarray) -> float:
+    """Distance from the point q to the closed polygon v (0 inside or on it)."""
+    k = len(v)
+    inside = False
+    for i in range(k):
+        a, b = v[i], v[(i + 1) % k]
+        if (a[1] > q[1]) != (b[1] > q[1]) and q[0] < a[0] + (q[1] - a[1]) * (b[0] - a[0]) / (
+            b[1] - a[1]
+        ):
+            inside = not inside
+    if inside:
+        return 0.0
+    dists = []
+    for i in range(k):
+        a, b = v[i], v[(i + 1) % k]
+        t = np.clip((q - a) @ (b - a) / ((b - a) @ (b - a)), 0.0, 1.0)
+        dists.append(float(np.hypot(*(q - a - t * (b - a)))))
+    return min(dists)
+
+
+HINGE_REACH = 0.25
+"""How far outside its body a hinge may lie, as a fraction of the body's diameter."""
 
 
 def polygon_area_centroid_inertia(vertices: ArrayLike) -> tuple[float, np.ndarray, float]:
@@ -125,6 +172,16 @@ def polygon_body(
     p_lo = np.asarray(lower_hinge, dtype=np.float64).reshape(2)
     if not (np.all(np.isfinite(p_up)) and np.all(np.isfinite(p_lo))):
         raise ValueError("upper_hinge, lower_hinge: must be finite.")
+    v = np.asarray(vertices, dtype=np.float64)
+    diameter = float(np.max(np.hypot(*(v[:, None, :] - v[None, :, :]).transpose(2, 0, 1))))
+    for name, q in (("upper_hinge", p_up), ("lower_hinge", p_lo)):
+        dist = _distance_to_polygon(v, q)
+        if dist > HINGE_REACH * diameter:
+            raise ValueError(
+                f"{name}: lies {dist:.4g} m outside the body, more than {HINGE_REACH:g} of its "
+                f"diameter ({diameter:.4g} m); hinges sit on or near the body (same frame as "
+                "`vertices`?)."
+            )
     u = p_lo - p_up
     l = float(np.hypot(*u))
     if l <= 0.0:

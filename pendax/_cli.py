@@ -1,9 +1,16 @@
-"""`pendax` command line: `pendax reproduce` (Sects. 3.2 and 4.2) and `pendax info`."""
+"""`pendax` command line: `pendax reproduce` (Sects. 3.2 and 4.2), `pendax sweep`, `pendax tune`
+and `pendax info`.
+
+Every option is checked before any compute, and so is the results folder (`pendax._outputs`);
+long phases report on stderr (`--quiet` silences them); a bad input or a failed solve ends with
+one line `pendax: error: ...` and exit status 2.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import time
@@ -12,6 +19,36 @@ from pathlib import Path
 import numpy as np
 
 from ._control import GUARDS
+from ._outputs import prepare_folder, run_metadata, write_atomic, write_json
+
+NOMINAL_UNITS = {
+    "t": "s", "theta": "rad", "thetadot": "rad/s", "Qc": "N m", "V": "V of Eq. (35) (J-like)",
+    "norm_A": "|dV/dthetadot|", "lam": "lambda of Eq. (36)", "wall_time_s": "s",
+    "peak_abs_Qc": "N m", "max_abs_error_20_25": "rad", "final_abs_error": "rad",
+}  # fmt: skip
+UNCERTAIN_UNITS = {
+    "t": "s", "theta, theta_a, e": "rad", "thetadot, thetadot_a, edot": "rad/s",
+    "Qc, Qu, peak_abs_Qc, peak_abs_Qu": "N m", "epsilon": "rad/s", "k": "1/s",
+    "beta": "N m (Eq. 44)", "densities_actual": "kg/m^3", "wall_time_s": "s",
+}  # fmt: skip
+SWEEP_UNITS = {
+    "param_density": "kg/m^3", "max_abs_e, bound_e, final_error": "rad",
+    "max_abs_edot, bound_edot": "rad/s", "peak_abs_Qu": "N m", "beta, beta_required": "N m",
+    "wall_time_s": "s",
+}  # fmt: skip
+
+
+class _Log:
+    """Phase messages on stderr with the time since the command started (none if quiet)."""
+
+    def __init__(self, quiet: bool):
+        self.quiet = quiet
+        self.t0 = time.perf_counter()
+
+    def __call__(self, msg: str) -> None:
+        if not self.quiet:
+            print(f"[pendax {time.perf_counter() - self.t0:6.1f} s] {msg}", file=sys.stderr,
+                  flush=True)  # fmt: skip
 
 
 def _summary_nominal(case, res, res_timed, compile_s, args, solver_name, a2):
@@ -68,55 +105,70 @@ def _summary_nominal(case, res, res_timed, compile_s, args, solver_name, a2):
     }
 
 
-def _run_nominal(px, case, args, out: Path):
-    kw = dict(t1=args.t1, rtol=args.rtol, atol=args.atol, save_steps=True, progress=args.progress)
-    res = px.simulate(case.p, case.controller, case.theta0, **kw)
-    timed = px.simulate(case.p, case.controller, case.theta0, **{**kw, "progress": False})
-    compile_s = max(res.wall_time_s - timed.wall_time_s, 0.0)
+def _timed_runs(run, args, log, what):
+    """`run(progress)` once with diffrax's progress meter if asked, then compiled + solved and
+    solved again for the timing (same flags, so the timed run never recompiles)."""
+    if args.progress:
+        log(f"{what}: solve with diffrax's progress meter")
+        run(True)
+    log(f"{what}: compile + solve")
+    res = run(False)
+    log(f"{what}: solve again, timed")
+    timed = run(False)
+    return res, timed, max(res.wall_time_s - timed.wall_time_s, 0.0)
+
+
+def _run_nominal(px, case, args, out: Path, root: Path, log):
+    kw = dict(t1=args.t1, rtol=args.rtol, atol=args.atol, save_steps=True)
+    tag = f"case ({case.name}) nominal"
+    res, timed, compile_s = _timed_runs(
+        lambda pr: px.simulate(case.p, case.controller, case.theta0, progress=pr, **kw), args,
+        log, tag,
+    )  # fmt: skip
     a2 = float(case.controller.V.a2)
     summary = _summary_nominal(case, res, timed, compile_s, args, "Rodas5P", a2)
-    out.mkdir(parents=True, exist_ok=True)
-    np.savez(
-        out / "trajectory.npz", t=np.asarray(res.t), theta=np.asarray(res.theta),
-        thetadot=np.asarray(res.thetadot), Qc=np.asarray(res.Q_c), V=np.asarray(res.V),
-        norm_A=np.asarray(res.norm_A), lam=np.asarray(res.lam),
+    summary["meta"] = run_metadata(NOMINAL_UNITS, args.command_line)
+    arrays = dict(
+        t=np.asarray(res.t), theta=np.asarray(res.theta), thetadot=np.asarray(res.thetadot),
+        Qc=np.asarray(res.Q_c), V=np.asarray(res.V), norm_A=np.asarray(res.norm_A),
+        lam=np.asarray(res.lam),
     )  # fmt: skip
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    write_atomic(out / "trajectory.npz", lambda tmp: np.savez(tmp, **arrays), root)
+    write_json(out / "summary.json", summary, root)
     if not args.no_figures:
         from . import plots as pl
 
+        log(f"{tag}: figures")
         tag = f"Case ({case.name})"
-        pl.plot_angles(res.t, res.theta, f"{tag}: angles", out / "angles.png")
-        pl.plot_errors(
-            res.t, res.theta, case.theta_final, title=f"{tag}: errors", path=out / "errors.png"
+        fig = lambda name, f, *a, **k: write_atomic(
+            out / name, lambda tmp: f(*a, **k, path=tmp), root
         )
-        pl.plot_lyapunov(
-            res.t,
-            res.V,
-            float(case.controller.V.alpha),
-            title=f"{tag}: V",
-            path=out / "lyapunov.png",
+        fig("angles.png", pl.plot_angles, res.t, res.theta, f"{tag}: angles")
+        fig(
+            "errors.png", pl.plot_errors, res.t, res.theta, case.theta_final, title=f"{tag}: errors"
         )
-        pl.plot_torques(res.t, res.Q_c, f"{tag}: control torques", out / "torques.png")
-        pl.plot_configuration(
-            case.p, res.theta[-1], f"{tag}: final configuration", out / "final_configuration.png"
-        )
-        pl.plot_singular_manifold(
-            res.t, res.norm_A, res.V, res.lam, res.Q_c, a2, res.t_steps, res.norm_A_steps,
-            res.V_steps, title=f"{tag}: the singular manifold A = 0", path=out / "singular_manifold.png",
-        )  # fmt: skip
+        fig("lyapunov.png", pl.plot_lyapunov, res.t, res.V, float(case.controller.V.alpha),
+            title=f"{tag}: V")  # fmt: skip
+        fig("torques.png", pl.plot_torques, res.t, res.Q_c, f"{tag}: control torques")
+        fig("final_configuration.png", pl.plot_configuration, case.p, res.theta[-1],
+            f"{tag}: final configuration")  # fmt: skip
+        fig("singular_manifold.png", pl.plot_singular_manifold, res.t, res.norm_A, res.V, res.lam,
+            res.Q_c, a2, res.t_steps, res.norm_A_steps, res.V_steps,
+            title=f"{tag}: the singular manifold A = 0")  # fmt: skip
         if not args.no_gif:
-            pl.animate(case.p, res.t, res.theta, out / "swing_up.gif", fps=args.gif_fps, title=tag)
+            log(f"case ({case.name}) nominal: GIF")
+            fig("swing_up.gif", pl.animate, case.p, res.t, res.theta, fps=args.gif_fps, title=tag)
     return summary
 
 
-def _run_uncertain(px, case, args, out: Path):
-    kw = dict(t1=args.t1, rtol=args.rtol, atol=args.atol_uncertain, progress=args.progress)
-    res = px.simulate_uncertain(case.p, case.p_actual, case.controller, case.smc, case.theta0, **kw)
-    timed = px.simulate_uncertain(
-        case.p, case.p_actual, case.controller, case.smc, case.theta0, **{**kw, "progress": False}
-    )
-    compile_s = max(res.wall_time_s - timed.wall_time_s, 0.0)
+def _run_uncertain(px, case, args, out: Path, root: Path, log):
+    kw = dict(t1=args.t1, rtol=args.rtol, atol=args.atol_uncertain)
+    res, timed, compile_s = _timed_runs(
+        lambda pr: px.simulate_uncertain(
+            case.p, case.p_actual, case.controller, case.smc, case.theta0, progress=pr, **kw
+        ),
+        args, log, f"case ({case.name}) uncertain",
+    )  # fmt: skip
     e, edot = np.abs(np.asarray(res.e)), np.abs(np.asarray(res.edot))
     smc = case.smc
     bound_e, bound_edot = float(smc.bound_e), float(smc.bound_edot)
@@ -149,91 +201,133 @@ def _run_uncertain(px, case, args, out: Path):
         "peak_abs_Qc": np.abs(np.asarray(res.Q_c)).max(axis=0).tolist(),
         "note": "beta_required is max over saved times of Eq. (53)'s right side",
     }
-    out.mkdir(parents=True, exist_ok=True)
-    np.savez(
-        out / "trajectory.npz", t=np.asarray(res.t), theta=np.asarray(res.theta),
-        thetadot=np.asarray(res.thetadot), theta_a=np.asarray(res.theta_a),
-        thetadot_a=np.asarray(res.thetadot_a), e=np.asarray(res.e), edot=np.asarray(res.edot),
-        Qc=np.asarray(res.Q_c), Qu=np.asarray(res.Q_u),
-        V=np.asarray(res.V), V_a=np.asarray(res.V_a), beta_required=np.asarray(res.beta_required),
+    summary["meta"] = run_metadata(UNCERTAIN_UNITS, args.command_line)
+    arrays = dict(
+        t=np.asarray(res.t), theta=np.asarray(res.theta), thetadot=np.asarray(res.thetadot),
+        theta_a=np.asarray(res.theta_a), thetadot_a=np.asarray(res.thetadot_a),
+        e=np.asarray(res.e), edot=np.asarray(res.edot), Qc=np.asarray(res.Q_c),
+        Qu=np.asarray(res.Q_u), V=np.asarray(res.V), V_a=np.asarray(res.V_a),
+        beta_required=np.asarray(res.beta_required),
     )  # fmt: skip
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    write_atomic(out / "trajectory.npz", lambda tmp: np.savez(tmp, **arrays), root)
+    write_json(out / "summary.json", summary, root)
     if not args.no_figures:
         from . import plots as pl
 
+        log(f"case ({case.name}) uncertain: figures")
         tag = f"Case ({case.name}), actual system"
-        pl.plot_angles(res.t, res.theta_a, f"{tag}: angles", out / "angles.png", sym=r"\theta_{a}")
-        pl.plot_tracking(res.t, res.e, res.edot, bound_e, bound_edot, title=f"{tag}: tracking errors",
-                         path=out / "tracking_errors.png")  # fmt: skip
-        pl.plot_torques(
-            res.t, res.Q_u, f"{tag}: additional torques", out / "torques_Qu.png", sym="Q^u"
+        fig = lambda name, f, *a, **k: write_atomic(
+            out / name, lambda tmp: f(*a, **k, path=tmp), root
         )
-        pl.plot_lyapunov(res.t, res.V_a, float(case.controller.V.alpha), V_other=res.V,
-                         title=f"{tag}: V of the actual system", path=out / "lyapunov.png")  # fmt: skip
+        fig("angles.png", pl.plot_angles, res.t, res.theta_a, f"{tag}: angles", sym=r"\theta_{a}")
+        fig("tracking_errors.png", pl.plot_tracking, res.t, res.e, res.edot, bound_e, bound_edot,
+            title=f"{tag}: tracking errors")  # fmt: skip
+        fig("torques_Qu.png", pl.plot_torques, res.t, res.Q_u, f"{tag}: additional torques",
+            sym="Q^u")  # fmt: skip
+        fig("lyapunov.png", pl.plot_lyapunov, res.t, res.V_a, float(case.controller.V.alpha),
+            V_other=res.V, title=f"{tag}: V of the actual system")  # fmt: skip
     return summary
 
 
 def _reproduce(args) -> int:
     import pendax as px
 
+    log = _Log(args.quiet)
     cases = ["i", "ii", "iii"] if args.case == "all" else [args.case]
-    out = Path(args.out)
+    out = prepare_folder(args.out, args.force)
     for name in cases:
         case = px.paper_case(name, start=args.start, delta=args.delta, guard=args.guard)
-        t0 = time.perf_counter()
-        print(f"[pendax] case ({name}): theta_f = {case.theta_final:.6f}, nominal ...", flush=True)
-        s = _run_nominal(px, case, args, out / f"case_{name}")
+        log(f"case ({name}): theta_f = {case.theta_final:.6f}, nominal closed loop")
+        s = _run_nominal(px, case, args, out / f"case_{name}", out, log)
         print(
-            f"[pendax]   nominal: success={s['success']} steps={s['steps_accepted']}+{s['steps_rejected']} "
-            f"rejected, run {s['wall_time_s']:.2f} s (compile {s['compile_time_s']:.1f} s), "
-            f"max |V/V0e^-t - 1| = {s['max_rel_dev_V_from_exponential']:.2e}, "
-            f"final max |e| = {max(s['final_abs_error']):.2e} rad  [{time.perf_counter() - t0:.1f} s]",
+            f"[pendax] case ({name}) nominal: success={s['success']} steps={s['steps_accepted']}+"
+            f"{s['steps_rejected']} rejected, run {s['wall_time_s']:.2f} s (compile "
+            f"{s['compile_time_s']:.1f} s), max |V/V0e^-t - 1| = "
+            f"{s['max_rel_dev_V_from_exponential']:.2e}, final max |e| = "
+            f"{max(s['final_abs_error']):.2e} rad",
             flush=True,
         )
         if args.uncertain:
-            t0 = time.perf_counter()
-            print(f"[pendax] case ({name}): uncertain (coupled nominal + actual) ...", flush=True)
-            u = _run_uncertain(px, case, args, out / f"case_{name}_uncertain")
+            log(f"case ({name}): uncertain (coupled nominal + actual)")
+            u = _run_uncertain(px, case, args, out / f"case_{name}_uncertain", out, log)
             print(
-                f"[pendax]   uncertain: success={u['success']} within_bounds={u['within_bounds']} "
-                f"max|e_a| = {max(u['max_abs_e']):.2e} (bound {u['bound_e']:.0e}), "
-                f"beta required {u['beta_required']:.1f} vs beta {u['beta']:.0e}, "
-                f"run {u['wall_time_s']:.2f} s  [{time.perf_counter() - t0:.1f} s]",
+                f"[pendax] case ({name}) uncertain: success={u['success']} within_bounds="
+                f"{u['within_bounds']} max|e_a| = {max(u['max_abs_e']):.2e} (bound "
+                f"{u['bound_e']:.0e}), beta required {u['beta_required']:.1f} vs beta "
+                f"{u['beta']:.0e}, run {u['wall_time_s']:.2f} s",
                 flush=True,
             )
     print(f"[pendax] results in {out.resolve()}")
     return 0
 
 
+def _init_distributed(args) -> None:
+    """Join a `jax.distributed` cluster before any JAX computation, if asked."""
+    explicit = args.coordinator is not None
+    if args.distributed == "off" and not explicit:
+        return
+    import jax
+
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")  # CPU hosts; GPUs ignore it
+    if explicit:
+        jax.distributed.initialize(
+            coordinator_address=args.coordinator, num_processes=args.num_processes,
+            process_id=args.process_id,
+        )  # fmt: skip
+    else:
+        jax.distributed.initialize()
+
+
 def _sweep(args) -> int:
+    _init_distributed(args)
+    import jax
+
     import pendax as px
 
-    if args.samples <= 0:
-        raise ValueError(f"--samples must be positive, got {args.samples}")
+    log = _Log(args.quiet)
+    lead = jax.process_index() == 0
+    out = prepare_folder(args.out, args.force) if lead else Path(args.out)
     case = px.paper_case(args.case)
     model = px.paper_uncertainty(case.p.n, args.halfwidth)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    print(f"[pendax] sweep: {args.samples} samples, case ({args.case}), density 7850 ± {args.halfwidth}"
-          f" kg/m^3, seed {args.seed}, chunk {args.chunk}", flush=True)  # fmt: skip
+    devices = min(jax.local_device_count(), math.ceil(args.samples / args.chunk))
+    per_chunk = args.chunk * devices
+    n_chunks = math.ceil(args.samples / per_chunk)
+    log(
+        f"sweep: {args.samples} samples, case ({args.case}), density 7850 ± {args.halfwidth} "
+        f"kg/m^3, seed {args.seed}; {n_chunks} chunk(s) of {args.chunk} lanes on each of "
+        f"{devices} device(s), {jax.process_count()} process(es)"
+    )
+    log("sweep: nominal solve (dense output), then compiling the per-device program")
+
+    def on_chunk(done, total, elapsed):
+        rate = min(done * per_chunk, args.samples) / elapsed
+        eta = (total - done) * elapsed / done
+        log(f"sweep: chunk {done}/{total}, {rate:.2f} samples/s, ETA {eta:.0f} s")
+
     res = px.sweep(
         case.p, case.controller, case.smc, case.theta0, model, args.samples, args.seed,
-        t1=args.t1, chunk_size=args.chunk, progress=not args.no_progress,
+        t1=args.t1, chunk_size=args.chunk, callback=on_chunk,
     )  # fmt: skip
+    if not lead:
+        return 0
     summary = {"case": args.case, "seed": args.seed, "t1": args.t1,
-               "density_halfwidth": args.halfwidth, **res.summary()}  # fmt: skip
-    np.savez(out / "sweep.npz", **{f"param_{k}": v for k, v in res.params.items()},
-             **{k: v for k, v in res.stats.items()})  # fmt: skip
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+               "density_halfwidth": args.halfwidth, "chunk": args.chunk, **res.summary(),
+               "meta": run_metadata(SWEEP_UNITS, args.command_line)}  # fmt: skip
+    arrays = {**{f"param_{k}": v for k, v in res.params.items()}, **res.stats}
+    write_atomic(out / "sweep.npz", lambda tmp: np.savez(tmp, **arrays), out)
+    write_json(out / "summary.json", summary, out)
     if not args.no_figures:
         from . import plots as pl
 
-        pl.plot_sweep(res, f"Case ({args.case})", out / "histograms.png")
+        log("sweep: figures (and the worst sample's coupled run)")
+        write_atomic(out / "histograms.png",
+                     lambda tmp: pl.plot_sweep(res, f"Case ({args.case})", tmp), out)  # fmt: skip
         w = summary["worst_sample"]["index"]
         pa = case.p.with_densities(res.params["density"][w], px.PAPER_DENSITY)
         u = px.simulate_uncertain(case.p, pa, case.controller, case.smc, case.theta0, t1=args.t1)
-        pl.plot_tracking(u.t, u.e, u.edot, res.bound_e, res.bound_edot,
-                         title=f"worst sample #{w}: tracking errors", path=out / "worst_sample_tracking.png")  # fmt: skip
+        write_atomic(out / "worst_sample_tracking.png", lambda tmp: pl.plot_tracking(
+            u.t, u.e, u.edot, res.bound_e, res.bound_edot,
+            title=f"worst sample #{w}: tracking errors", path=tmp), out)  # fmt: skip
     print(f"[pendax] {summary['succeeded']}/{summary['samples']} succeeded, within bounds "
           f"{summary['within_bounds_fraction']:.1%}, beta required max {summary['beta_required_max']:.1f}, "
           f"{summary['samples_per_second']:.2f} samples/s on {summary['devices']} device(s); results in {out.resolve()}")  # fmt: skip
@@ -243,16 +337,22 @@ def _sweep(args) -> int:
 def _tune(args) -> int:
     import pendax as px
 
-    if args.steps <= 0:
-        raise ValueError(f"--steps must be positive, got {args.steps}")
+    weights, _, uncertain = px.parse_objective(args.objective)
+    if args.samples and not uncertain:
+        raise ValueError(
+            f"--samples {args.samples}: robust tuning needs an uncertain objective (robust, "
+            f"track, Qu); '{args.objective}' tunes the nominal system, where it has no effect."
+        )
+    out = prepare_folder(args.out, args.force)
     summary = px.run_tuning_report(
-        args.objective, args.steps, args.out, args.t1, case=args.case, optimizer=args.optimizer,
+        args.objective, args.steps, str(out), args.t1, case=args.case, optimizer=args.optimizer,
         lr=args.lr, n=args.n, eval_t1=args.eval_t1, samples=args.samples, free_alpha=args.free_alpha,
+        progress=not args.quiet,
     )  # fmt: skip
     print(
         json.dumps({k: v for k, v in summary.items() if not isinstance(v, list | dict)}, indent=1)
     )
-    print(f"[pendax] tuning report in {Path(args.out).resolve()}")
+    print(f"[pendax] tuning report in {out.resolve()}")
     return 0
 
 
@@ -290,22 +390,59 @@ def _nonneg(x: str) -> float:
     return v
 
 
+def _count(x: str) -> int:
+    try:
+        v = int(x)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {x}") from None
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {x}")
+    return v
+
+
+def _count0(x: str) -> int:
+    return 0 if x.strip() == "0" else _count(x)
+
+
+def _seed(x: str) -> int:
+    try:
+        v = int(x)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer, got {x}") from None
+    if not 0 <= v < 2**63:
+        raise argparse.ArgumentTypeError(f"must be an integer in [0, 2**63), got {x}")
+    return v
+
+
+def _common(sp, out_default: str) -> None:
+    sp.add_argument("--out", default=out_default, help=f"results folder (default {out_default}); "
+                    "refused if it holds anything, unless --force")  # fmt: skip
+    sp.add_argument("--force", action="store_true",
+                    help="replace the results pendax wrote in --out before (nothing else there)")  # fmt: skip
+    sp.add_argument("--quiet", action="store_true", help="no progress messages on stderr")
+
+
 def build_parser() -> argparse.ArgumentParser:
+    from . import __version__
+
     ap = argparse.ArgumentParser(prog="pendax", description=__doc__)
+    ap.add_argument("--version", action="version", version=f"pendax {__version__}")
     sub = ap.add_subparsers(dest="command", required=True)
     r = sub.add_parser("reproduce", help="reproduce Sect. 3.2 (and with --uncertain Sect. 4.2)")
-    r.add_argument("--case", choices=["i", "ii", "iii", "all"], default="i")
+    r.add_argument("--case", choices=["i", "ii", "iii", "all"], default="i",
+                   help="theta_f = pi (i), 5 pi/4 (ii), 3 pi (iii), or all three")  # fmt: skip
     r.add_argument(
         "--uncertain", action="store_true", help="also the uncertain system of Sect. 4.2"
     )
-    r.add_argument("--out", default="results")
+    _common(r, "results")
     r.add_argument("--t1", type=_positive, default=25.0, help="final time (s), default 25")
-    r.add_argument("--rtol", type=_positive, default=1e-7)
+    r.add_argument("--rtol", type=_positive, default=1e-7, help="relative tolerance (paper: 1e-7)")
     r.add_argument("--atol", type=_positive, default=1e-9, help="nominal atol (paper: 1e-9)")
     r.add_argument(
         "--atol-uncertain", type=_positive, default=1e-10, help="coupled atol (paper: 1e-10)"
     )
-    r.add_argument("--delta", type=_nonneg, default=None, help="A = 0 guard of the controller")
+    r.add_argument("--delta", type=_nonneg, default=None,
+                   help="A = 0 guard of the controller (default 1e-15)")  # fmt: skip
     r.add_argument(
         "--guard",
         choices=GUARDS,
@@ -313,53 +450,95 @@ def build_parser() -> argparse.ArgumentParser:
         help="how the A = 0 layer is treated: Tikhonov (default) or exact (A θ̈ = b kept to "
         "round-off; more steps)",
     )
-    r.add_argument("--start", choices=["equilibrium", "zero"], default="equilibrium")
-    r.add_argument("--no-figures", action="store_true")
-    r.add_argument("--no-gif", action="store_true")
-    r.add_argument("--gif-fps", type=int, default=8)
-    r.add_argument("--progress", action="store_true", help="diffrax progress bar")
+    r.add_argument("--start", choices=["equilibrium", "zero"], default="equilibrium",
+                   help="start at rest in the stable static equilibrium (paper) or at theta = 0")  # fmt: skip
+    r.add_argument("--no-figures", action="store_true", help="write no figures (nor the GIF)")
+    r.add_argument("--no-gif", action="store_true", help="write no swing_up.gif")
+    r.add_argument("--gif-fps", type=_count, default=8, help="GIF frames per second (default 8)")
+    r.add_argument("--progress", action="store_true",
+                   help="show diffrax's progress meter in an extra, untimed solve")  # fmt: skip
     r.set_defaults(func=_reproduce)
     w = sub.add_parser(
         "sweep", help="Monte-Carlo sweep over uncertain densities (Sect. 4.2 at scale)"
     )
-    w.add_argument("--samples", type=int, default=1000)
-    w.add_argument("--seed", type=int, default=0)
-    w.add_argument("--case", choices=["i", "ii", "iii"], default="i")
-    w.add_argument("--out", default="results/sweep")
-    w.add_argument("--t1", type=_positive, default=25.0)
-    w.add_argument("--halfwidth", type=_positive, default=150.0, help="density ± (kg/m^3)")
-    w.add_argument("--chunk", type=int, default=64, help="samples per device per chunk")
-    w.add_argument("--no-figures", action="store_true")
-    w.add_argument("--no-progress", action="store_true")
+    w.add_argument("--samples", type=_count, default=1000, help="number of actual pendulums")
+    w.add_argument("--seed", type=_seed, default=0, help="sample i is drawn from fold_in(seed, i)")
+    w.add_argument("--case", choices=["i", "ii", "iii"], default="i", help="the paper's case")
+    _common(w, "results/sweep")
+    w.add_argument("--t1", type=_positive, default=25.0, help="final time (s), default 25")
+    w.add_argument("--halfwidth", type=_positive, default=150.0,
+                   help="density uniform in 7850 ± this (kg/m^3), default 150")  # fmt: skip
+    w.add_argument("--chunk", type=_count, default=64,
+                   help="lanes of the per-device program (default 64); a sample's numbers "
+                   "depend on it, not on the device or process count")  # fmt: skip
+    w.add_argument("--no-figures", action="store_true", help="write no figures")
+    w.add_argument("--distributed", choices=["off", "auto"], default="off",
+                   help="auto: join a jax.distributed cluster detected from the environment "
+                   "(SLURM, ...); see --coordinator for an explicit one")  # fmt: skip
+    w.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                   help="join an explicit jax.distributed cluster at this coordinator")  # fmt: skip
+    w.add_argument("--num-processes", type=_count, default=None,
+                   help="processes in the cluster (with --coordinator)")  # fmt: skip
+    w.add_argument("--process-id", type=int, default=None,
+                   help="this process's index, 0 .. num-processes - 1 (with --coordinator)")  # fmt: skip
     w.set_defaults(func=_sweep)
     t = sub.add_parser(
         "tune", help="tune a1, a2, a12 (and k) by gradient descent through the solves"
     )
     t.add_argument("--objective", default="effort",
                    help="effort | peak | settle | terminal | singular | robust | 'term=w,term=w,...'")  # fmt: skip
-    t.add_argument("--steps", type=int, default=20)
-    t.add_argument("--out", default="results/tune")
+    t.add_argument("--steps", type=_count, default=20, help="optimiser steps (default 20)")
+    _common(t, "results/tune")
     t.add_argument("--t1", type=_positive, default=3.0, help="horizon tuned over (s)")
     t.add_argument(
         "--eval-t1", type=_positive, default=None, help="horizon of the before/after check"
     )
-    t.add_argument("--case", choices=["i", "ii", "iii"], default="i")
-    t.add_argument("--optimizer", choices=["adam", "lbfgs"], default="adam")
-    t.add_argument("--lr", type=_positive, default=None)
-    t.add_argument("--n", type=int, default=10)
-    t.add_argument(
-        "--samples", type=int, default=0, help="robust tuning over S sampled actual systems"
-    )
-    t.add_argument("--free-alpha", action="store_true")
+    t.add_argument("--case", choices=["i", "ii", "iii"], default="i", help="the paper's case")
+    t.add_argument("--optimizer", choices=["adam", "lbfgs"], default="adam", help="optax optimiser")
+    t.add_argument("--lr", type=_positive, default=None,
+                   help="learning rate (default: the preset's, 0.05 or 0.3)")  # fmt: skip
+    t.add_argument("--n", type=_count, default=10, help="number of bodies (default 10)")
+    t.add_argument("--samples", type=_count0, default=0,
+                   help="robust tuning over S sampled actual systems (uncertain objectives only)")  # fmt: skip
+    t.add_argument("--free-alpha", action="store_true",
+                   help="tune alpha below 2 a12/a2 instead of tying it")  # fmt: skip
     t.set_defaults(func=_tune)
     i = sub.add_parser("info", help="print the paper system's parameters, M and F at rest")
     i.set_defaults(func=_info)
     return ap
 
 
+def _check_args(ap, args, argv) -> None:
+    """Options given twice, and option combinations that would be ignored, are errors."""
+    seen = set()
+    for tok in argv:
+        if tok.startswith("--"):
+            name = tok.split("=", 1)[0]
+            if name in seen:
+                ap.error(f"{name} given more than once")
+            seen.add(name)
+    if args.command == "sweep":
+        given = [args.num_processes is not None, args.process_id is not None]
+        if args.coordinator is None and any(given):
+            ap.error("--num-processes/--process-id need --coordinator")
+        if args.coordinator is not None:
+            if not all(given):
+                ap.error("--coordinator needs --num-processes and --process-id")
+            if not 0 <= args.process_id < args.num_processes:
+                ap.error(
+                    f"--process-id must be in [0, {args.num_processes}), got {args.process_id}"
+                )
+            if args.distributed == "auto":
+                ap.error("--distributed auto and --coordinator exclude each other")
+
+
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("MPLBACKEND", "Agg")
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    ap = build_parser()
+    args = ap.parse_args(argv)
+    _check_args(ap, args, argv)
+    args.command_line = " ".join(["pendax", *argv])
     try:
         return args.func(args)
     except (ValueError, RuntimeError) as err:

@@ -1,10 +1,13 @@
 r"""Running one function over many samples on several devices and processes.
 
-A batch is split into fixed-size chunks; each chunk is `vmap`ped and sharded over the local
-devices with `jax.shard_map` (each device runs its own lanes), and under `jax.distributed` the
-chunks are dealt round-robin to the processes and the results all-gathered. Every device always
-runs the same lane count (the last chunk is padded by repetition), so a sample's result does
-not depend on the chunk, the device or the process it ran on.
+A batch is split into fixed-size chunks; each chunk is split evenly over the local devices, every
+device running the same compiled single-device program (`jit(vmap(fn))` of a fixed lane count),
+and under `jax.distributed` the chunks are dealt round-robin to the processes and the results
+all-gathered. The last chunk is padded by repetition, so every program has the same shape and a
+sample's result does not depend on the sample count, the chunk, the device count or the process
+it ran on. It does depend on the lane count of the program: XLA compiles a `vmap` of another
+width differently, and the stiff error dynamics amplify the round-off (measured: 5e-7 relative
+in max |e_a| between widths 2 and 3).
 """
 
 from __future__ import annotations
@@ -12,31 +15,56 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Callable, Hashable
+from concurrent.futures import ThreadPoolExecutor
 
 import equinox as eqx
 import jax
 import numpy as np
-from jax.sharding import Mesh, PartitionSpec
 
 __all__ = ["device_map", "process_chunks", "gather_chunks", "chunk_indices"]
 
 
 @functools.lru_cache(maxsize=16)
+def _vmapped(fn: Callable) -> Callable:
+    return eqx.filter_jit(jax.vmap(fn, in_axes=(None, 0)))
+
+
 def device_map(fn: Callable, devices: tuple) -> Callable:
     """`run(shared, batch)`: `fn(shared, item)` for every item of `batch` (a pytree with a
-    leading axis, a multiple of `len(devices)`), `vmap`ped and sharded over `devices`; jitted.
-    `fn` must be hashable (compiled programs are cached on `(fn, devices)`)."""
+    leading axis, a multiple of `len(devices)`).
+
+    Every device runs the *same* single-device program — `jit(vmap(fn))` over its equal share of
+    the batch, dispatched from one thread per device so that the devices run concurrently — so
+    a lane's result is bit-for-bit what one device gives. (A `shard_map` over the devices is an
+    SPMD program that XLA compiles and fuses apart; its round-off, amplified by adaptive step
+    control, changed step counts and numbers at 1e-3 relative.) `fn` must be hashable: the
+    compiled program is cached on it.
+    """
     assert isinstance(fn, Hashable)
-    mesh = Mesh(np.array(devices), ("s",))
-    batched = jax.vmap(fn, in_axes=(None, 0))
-    run = jax.shard_map(
-        batched,
-        mesh=mesh,
-        in_specs=(PartitionSpec(), PartitionSpec("s")),
-        out_specs=PartitionSpec("s"),
-        check_vma=False,
-    )
-    return eqx.filter_jit(run)
+    run = _vmapped(fn)
+    devices = tuple(devices)
+
+    def call(shared, batch):
+        size = jax.tree_util.tree_leaves(batch)[0].shape[0]
+        per = size // len(devices)
+        parts = [
+            jax.tree_util.tree_map(lambda x, i=i: x[i * per : (i + 1) * per], batch)
+            for i in range(len(devices))
+        ]
+
+        def on(i):
+            put = lambda x: jax.device_put(x, devices[i]) if eqx.is_array(x) else x
+            out = run(jax.tree_util.tree_map(put, shared), jax.tree_util.tree_map(put, parts[i]))
+            return jax.block_until_ready(out)
+
+        if len(devices) == 1:
+            return on(0)
+
+        with ThreadPoolExecutor(len(devices)) as pool:
+            outs = list(pool.map(on, range(len(devices))))
+        return jax.tree_util.tree_map(lambda *x: np.concatenate([np.asarray(a) for a in x]), *outs)
+
+    return call
 
 
 def process_chunks(n_chunks: int) -> list[int]:

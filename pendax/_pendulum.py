@@ -44,7 +44,7 @@ class Pendulum(eqx.Module):
     - `c_hat`, `d_hat`: hinge damping, torque at hinge $i$ =
       $\hat c_i \Delta\omega_i + \hat d_i \Delta\omega_i^3$ with
       $\Delta\omega_i = \dot\theta_i - \dot\theta_{i-1}$ (Eq. 24); non-negative;
-    - `g`: gravitational acceleration (m/s², default 9.81; docs/paper-notes.md, 'Gravity');
+    - `g`: gravitational acceleration (m/s², positive, default 9.81; docs/paper-notes.md, 'Gravity');
     - `outline`: optional polygons `(n, k, 2)` in each body's hinge frame, for drawing only.
 
     Construction validates the values (when they are concrete): a `ValueError` names the
@@ -103,6 +103,10 @@ class Pendulum(eqx.Module):
                 raise ValueError(f"{k}: must be finite, got {c}.")
             if k in ("m", "J", "l", "b") and not np.all(c > 0):
                 raise ValueError(f"{k}: must be positive for every body, got {c}.")
+            if k == "g" and not c > 0:
+                raise ValueError(
+                    f"g: gravity must be positive (m/s², pointing down the pendulum), got {c}."
+                )
             if k in ("c_hat", "d_hat") and not np.all(c >= 0):
                 raise ValueError(f"{k}: hinge damping must be non-negative, got {c}.")
         self.m, self.J, self.l, self.b, self.psi = (arrs[k] for k in ("m", "J", "l", "b", "psi"))

@@ -3,7 +3,6 @@ with full-accuracy runs, and write `history.json`, `summary.json` and `before_af
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Sequence
 
@@ -11,11 +10,12 @@ import jax.numpy as jnp
 
 from ._gains import controllers
 from ._objectives import OBJECTIVE_TERMS, UNCERTAIN_TERMS, make_problem
+from ._outputs import run_metadata, write_atomic, write_json
 from ._paper import paper_case
 from ._simulate import simulate, simulate_uncertain
 from ._tuning import tune
 
-__all__ = ["PRESETS", "run_tuning_report"]
+__all__ = ["PRESETS", "parse_objective", "run_tuning_report"]
 
 PRESETS = {
     "effort": ({"effort": 1.0, "terminal": 1.0}, ("a1", "a12"), False),
@@ -30,7 +30,8 @@ PRESETS = {
 _PRESET_LR = {"singular": 0.3, "robust": 0.3}
 
 
-def _parse_objective(objective: str):
+def parse_objective(objective: str) -> tuple[dict, tuple, bool]:
+    """`(weights, tuned gains, uncertain)` of a preset name or a "term=weight,..." string."""
     if objective in PRESETS:
         return PRESETS[objective]
     weights = {}
@@ -113,7 +114,7 @@ def run_tuning_report(
     default the paper's) and `**tune_kwargs` (e.g. `bounds`, `extra`, `ftol`) go to
     `make_problem` / `tune`. Returns the summary dict.
     """
-    weights, default_names, uncertain = _parse_objective(objective)
+    weights, default_names, uncertain = parse_objective(objective)
     if lr is None:
         lr = _PRESET_LR.get(objective, 0.05)
     names = tuple(names) if names is not None else default_names
@@ -125,8 +126,7 @@ def run_tuning_report(
         lr=lr, progress=progress, **tune_kwargs,
     )  # fmt: skip
     os.makedirs(out_dir, exist_ok=True)
-    with open(os.path.join(out_dir, "history.json"), "w") as f:
-        json.dump(res.history, f, indent=1)
+    write_json(os.path.join(out_dir, "history.json"), res.history)
     T = float(eval_t1 or t1)
     before, rb = _evaluate(case, n, T, res.initial_gains, uncertain)
     after, ra = _evaluate(case, n, T, res.gains, uncertain)
@@ -143,12 +143,13 @@ def run_tuning_report(
         min_distance_A0_before=before["min_distance_A0"],
         min_distance_A0_after=after["min_distance_A0"],
     )  # fmt: skip
-    with open(os.path.join(out_dir, "summary.json"), "w") as f:
-        json.dump(summary, f, indent=1)
+    summary["meta"] = run_metadata({"t1, eval_t1, solve_time_*_s": "s", "peak_torque_*": "N m"})
+    write_json(os.path.join(out_dir, "summary.json"), summary)
     from . import plots
 
-    plots.plot_before_after(
-        rb, ra, res, uncertain, os.path.join(out_dir, "before_after.png"),
-        paper_case(case, n=n).theta_final,
-    )  # fmt: skip
+    theta_f = paper_case(case, n=n).theta_final
+    write_atomic(
+        os.path.join(out_dir, "before_after.png"),
+        lambda tmp: plots.plot_before_after(rb, ra, res, uncertain, tmp, theta_f),
+    )
     return summary

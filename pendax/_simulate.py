@@ -54,8 +54,44 @@ def _state_vector(name: str, v, n: int, default=None) -> Array:
     """`v` as a float64 `(n,)` array (`default` when `v is None`), or a `ValueError` naming it."""
     v = default if v is None else jnp.asarray(v, dtype=jnp.float64)
     if v.shape != (n,):
-        raise ValueError(f"{name}: expected shape ({n},), got {v.shape}.")
+        raise ValueError(f"{name}: expected shape ({n},), one value per body, got {v.shape}.")
+    c = np.asarray(v)
+    if not np.all(np.isfinite(c)):
+        raise ValueError(f"{name}: must be finite, got {c}.")
     return v
+
+
+def _check_controller(p: Pendulum, controller: LyapunovController) -> None:
+    """The controller's target and weight fit the pendulum's n bodies (`ValueError` naming them)."""
+    if not isinstance(controller, LyapunovController):
+        raise ValueError(
+            f"controller: must be a LyapunovController, got {type(controller).__name__}."
+        )
+    theta_f = controller.V.theta_f
+    if theta_f is not None and jnp.shape(theta_f) not in ((), (p.n,)):
+        raise ValueError(
+            f"controller: its target theta_f has shape {jnp.shape(theta_f)}, the pendulum has "
+            f"n = {p.n} bodies."
+        )
+    N = controller.N
+    if N is not None and not callable(N) and jnp.shape(N) != (p.n, p.n):
+        raise ValueError(f"controller.N: expected shape ({p.n}, {p.n}), got {jnp.shape(N)}.")
+
+
+def _save_times(t1: float, ts, dt_save: float) -> Array:
+    """The save grid: `ts` (checked: 1-d, increasing, within [0, t1]) or every `dt_save`."""
+    if ts is None:
+        if not (np.isfinite(dt_save) and 0 < dt_save <= t1):
+            raise ValueError(f"dt_save: must be positive and at most t1 = {t1}, got {dt_save}.")
+        return jnp.asarray(_default_ts(t1, dt_save), dtype=jnp.float64)
+    c = np.asarray(ts, dtype=np.float64)
+    if c.ndim != 1 or c.size == 0 or not np.all(np.isfinite(c)):
+        raise ValueError(
+            f"ts: expected a non-empty 1-d array of finite times, got shape {c.shape}."
+        )
+    if np.any(np.diff(c) < 0) or c[0] < 0 or c[-1] > t1:
+        raise ValueError(f"ts: must be non-decreasing and within [0, t1 = {t1}].")
+    return jnp.asarray(c)
 
 
 def _check_tolerances(rtol, atol, t1):
@@ -167,7 +203,8 @@ def simulate(
     if dtmax is not None and not (np.isfinite(dtmax) and dtmax > 0):
         raise ValueError(f"dtmax: must be positive (or None), got {dtmax}.")
     ss = stepsize_controller or diffrax.PIDController(rtol=rtol, atol=atol, dtmax=dtmax)
-    ts = jnp.asarray(_default_ts(t1, dt_save) if ts is None else ts, dtype=jnp.float64)
+    _check_controller(p, controller)
+    ts = _save_times(t1, ts, dt_save)
     loop = NominalLoop(p, controller)
     subs = [diffrax.SubSaveAt(ts=ts, fn=loop.observe)]
     if save_steps:
@@ -255,7 +292,8 @@ def simulate_uncertain(
     thetadot_a0 = _state_vector("thetadot_a0", thetadot_a0, p.n, thetadot0)
     solver = Rodas5P() if solver is None else solver
     ss = stepsize_controller or diffrax.PIDController(rtol=rtol, atol=atol)
-    ts = jnp.asarray(_default_ts(t1, dt_save) if ts is None else ts, dtype=jnp.float64)
+    _check_controller(p, controller)
+    ts = _save_times(t1, ts, dt_save)
     loop = CoupledLoop(p, p_actual, controller, smc)
     y0 = (theta0, thetadot0, theta_a0, thetadot_a0)
     saveat = diffrax.SaveAt(ts=ts, fn=loop.observe)

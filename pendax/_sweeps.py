@@ -13,8 +13,8 @@ numbers agree with the coupled `simulate_uncertain` (max |e_a| 1.50303e-10 vs 1.
 one sample) and are taken at every accepted step of the error solve (`TrackingErrorLoop.observe`).
 
 **Scale-out** (`pendax._distributed`): samples run in fixed-size chunks (bounded memory for
-any count), each chunk `vmap`ped and sharded over all local devices, and across processes
-with `jax.distributed`.
+any count), each chunk split over the local devices, every device running the same compiled
+`vmap` program, and across processes with `jax.distributed`.
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ from ._closed_loop import TRACKING_STATS, NominalLoop, TrackingErrorLoop, solve_
 from ._control import LyapunovController, SlidingModeController
 from ._distributed import chunk_indices, device_map, gather_chunks, process_chunks
 from ._pendulum import Pendulum
-from ._simulate import _check_tolerances
+from ._simulate import _check_controller, _check_tolerances, _state_vector
 from ._uncertainty import UncertaintyModel
 
 __all__ = ["SweepResult", "solve_nominal_dense", "sweep", "sweep_pendulums"]
@@ -174,12 +174,18 @@ def sweep(
     nominal system `p` under `controller` + `smc`, all starting at rest at `theta0`.
 
     Sample `i` is drawn from `fold_in(PRNGKey(seed), i)`, so it is the same whatever the sample
-    count, chunking, device or process count. Keyword arguments go to `sweep_pendulums`.
+    count, chunking, device or process count; each chunk draws its own samples, so memory is
+    bounded by the chunk (plus the per-sample results). Keyword arguments as for
+    `sweep_pendulums`.
     """
     if not (isinstance(samples, int | np.integer) and samples > 0):
         raise ValueError(f"samples: must be a positive integer, got {samples!r}.")
-    params, actuals = model.sample(jax.random.PRNGKey(seed), p, int(samples))
-    return sweep_pendulums(p, controller, smc, theta0, actuals, params=params, **kwargs)
+    if not (isinstance(seed, int | np.integer) and 0 <= seed < 2**63):
+        raise ValueError(f"seed: must be an integer in [0, 2**63), got {seed!r}.")
+    key = jax.random.PRNGKey(seed)
+    model.sample(key, p, 1)  # checks the model against p before any compute
+    draw = lambda idx: model.sample_at(key, p, idx)
+    return _sweep(p, controller, smc, theta0, int(samples), draw, **kwargs)
 
 
 def sweep_pendulums(
@@ -205,30 +211,53 @@ def sweep_pendulums(
     against the nominal system; the engine behind `sweep`.
 
     Each chunk holds `chunk_size` samples *per device* (the last chunk is padded by repeating
-    its last sample): every device always runs a `vmap` of `chunk_size` lanes, so a sample's
-    draws, flags and step counts are bit-for-bit the same on 1 or many devices and processes,
-    and its numbers agree to a few ulp (the programs are compiled apart). Chunks are sharded
-    over `devices` (default: all local devices) with `jax.shard_map`; under `jax.distributed`
-    each process runs every `process_count`-th chunk and the results are all-gathered.
-    Memory is bounded by the chunk, whatever the sample count. Failures (`throw=False` per
-    sample) are counted and reported with their parameters.
+    its last sample), and every device runs the same compiled single-device program of
+    `chunk_size` lanes (`pendax._distributed.device_map`), so a sample's draws, flags, step
+    counts and numbers are bit-for-bit the same whatever the sample count and on 1 or many
+    devices and processes. They do depend on `chunk_size`, the lane count of the program
+    (XLA compiles another width apart; module docstring of `pendax._distributed`). A sweep
+    smaller than `chunk_size` × devices uses only as many devices as it fills. Under
+    `jax.distributed` each process runs every `process_count`-th chunk and the results are
+    all-gathered. Memory is bounded by the chunk, whatever the sample count. Failures
+    (`throw=False` per sample) are counted and reported with their parameters.
 
     `rtol`/`atol` apply to the error state (atol 1e-14 resolves errors of ~1e-10); the nominal
     solve uses `nominal_rtol`/`nominal_atol`, tight because the error dynamics are driven by its
     dense interpolant.
     """
     samples = int(jax.tree_util.tree_leaves(actuals)[0].shape[0])
-    if not (isinstance(chunk_size, int | np.integer) and chunk_size > 0):
-        raise ValueError(f"chunk_size: must be a positive integer, got {chunk_size!r}.")
-    _check_tolerances(rtol, atol, t1)
     if actuals.m.ndim != 2 or actuals.m.shape[1] != p.n:
         raise ValueError(
             f"actuals: expected a batch of pendulums with n = {p.n}, got m of shape {actuals.m.shape}."
         )
+    params = params or {}
+
+    def draw(idx):
+        pick = lambda x: x[idx]
+        return {k: pick(v) for k, v in params.items()}, jax.tree_util.tree_map(pick, actuals)
+
+    return _sweep(p, controller, smc, theta0, samples, draw, t1=t1, rtol=rtol, atol=atol,
+                  nominal_rtol=nominal_rtol, nominal_atol=nominal_atol, chunk_size=chunk_size,
+                  max_steps=max_steps, devices=devices, progress=progress, callback=callback)  # fmt: skip
+
+
+def _sweep(
+    p, controller, smc, theta0, samples: int, draw: Callable, *, t1: float = 25.0,
+    rtol: float = 1e-7, atol: float = 1e-14, nominal_rtol: float = 1e-10,
+    nominal_atol: float = 1e-12, chunk_size: int = 64, max_steps: int = 20_000,
+    devices: list | None = None, progress: bool = False, callback: Callable | None = None,
+) -> SweepResult:  # fmt: skip
+    """The engine of `sweep` and `sweep_pendulums`: `draw(indices) -> (values, actuals)`
+    gives the samples of one chunk."""
+    if not (isinstance(chunk_size, int | np.integer) and chunk_size > 0):
+        raise ValueError(f"chunk_size: must be a positive integer, got {chunk_size!r}.")
+    _check_tolerances(rtol, atol, t1)
     devices = list(jax.local_devices() if devices is None else devices)
+    devices = devices[: max(1, math.ceil(samples / int(chunk_size)))]
     nd = len(devices)
     chunk = int(chunk_size) * nd
-    theta0 = jnp.asarray(theta0, jnp.float64)
+    theta0 = _state_vector("theta0", theta0, p.n)
+    _check_controller(p, controller)
     theta_f = controller.V.theta_f
     theta_f = jnp.full(p.n, jnp.nan) if theta_f is None else jnp.broadcast_to(theta_f, (p.n,))
     t_start = time.perf_counter()
@@ -245,8 +274,10 @@ def sweep_pendulums(
         bar = tqdm(total=len(mine) * chunk, unit="sample", desc="sweep")
     for j, c in enumerate(mine):
         idx = chunk_indices(c, chunk, samples)
-        sub = jax.tree_util.tree_map(lambda x, idx=idx: x[idx], actuals)
-        results.append(jax.tree_util.tree_map(np.asarray, run(shared, sub)))
+        values, sub = draw(idx)
+        out = run(shared, sub)
+        out.update({f"param_{k}": v for k, v in values.items()})
+        results.append(jax.tree_util.tree_map(np.asarray, out))
         if bar is not None:
             el = time.perf_counter() - t_start
             bar.update(chunk)
@@ -257,14 +288,16 @@ def sweep_pendulums(
         bar.close()
     stacked = {k: np.stack([r[k] for r in results]) for k in results[0]}  # (my_chunks, chunk)
     stacked = gather_chunks(stacked, n_chunks)
-    stats = {k: v.reshape(-1)[:samples] for k, v in stacked.items()}
+    flat = {k: v.reshape(-1, *v.shape[2:])[:samples] for k, v in stacked.items()}
+    params = {k[len("param_") :]: v for k, v in flat.items() if k.startswith("param_")}
+    stats = {k: v for k, v in flat.items() if not k.startswith("param_")}
     stats["success"] = stats["success"].astype(bool)
     stats["within_bounds"] = (stats["max_abs_e"] <= float(smc.bound_e)) & (
         stats["max_abs_edot"] <= float(smc.bound_edot)
     )
     wall = time.perf_counter() - t_start
     return SweepResult(
-        params={k: np.asarray(v) for k, v in (params or {}).items()}, stats=stats,
+        params=params, stats=stats,
         bound_e=float(smc.bound_e), bound_edot=float(smc.bound_edot), beta=float(smc.beta),
         eps=float(smc.eps), wall_time_s=wall, devices=nd, processes=jax.process_count(),
     )  # fmt: skip

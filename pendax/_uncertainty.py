@@ -79,8 +79,10 @@ class UncertaintyModel(eqx.Module):
     `dists` maps a parameter name to a `Uniform` or `Normal` drawn per body: `"density"`
     (scales `m` and `J` from `reference_density`, as in Sect. 4.2), or any `Pendulum` field
     `"m"`, `"J"`, `"l"`, `"b"`, `"psi"`, `"c_hat"`, `"d_hat"` (absolute values). Parameters not
-    named keep their nominal values. Draws are validated like a `Pendulum` (positive m, J, l, b;
-    non-negative damping) by clipping the distribution bounds where needed.
+    named keep their nominal values. Every draw must be a valid `Pendulum`, so the bounds are
+    checked at construction, never clipped: a positive parameter (density, m, J, l, b) needs a
+    positive lower bound — a `Normal` for one needs `low=` (its default is -inf) — and
+    damping a non-negative one.
     """
 
     dists: dict
@@ -96,7 +98,11 @@ class UncertaintyModel(eqx.Module):
                 raise ValueError(f"dists[{k!r}]: must be Uniform or Normal.")
             lo = _concrete(d.low)
             if k in ("density", "m", "J", "l", "b") and lo is not None and np.any(lo <= 0):
-                raise ValueError(f"dists[{k!r}]: the lower bound must be positive, got {lo}.")
+                hint = " (give the Normal a positive `low=`)" if isinstance(d, Normal) else ""
+                raise ValueError(
+                    f"dists[{k!r}]: {k} is positive, so the lower bound must be positive, got "
+                    f"{lo}{hint}."
+                )
             if k in ("c_hat", "d_hat") and lo is not None and np.any(lo < 0):
                 raise ValueError(f"dists[{k!r}]: the lower bound must be non-negative, got {lo}.")
 
@@ -105,13 +111,29 @@ class UncertaintyModel(eqx.Module):
         of shape `(num, n)`. Sample `i` depends only on `(key, i)`, not on `num`."""
         if not (isinstance(num, int | np.integer) and num > 0):
             raise ValueError(f"samples: must be a positive integer, got {num!r}.")
-        keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(num))
+        return self.sample_at(key, p, np.arange(num))
+
+    def sample_at(self, key: Array, p: Pendulum, indices: ArrayLike) -> tuple[dict, Pendulum]:
+        """The samples `indices` (sample $i$ from `fold_in(key, i)`), as for `sample`."""
+        self._check_bodies(p)
+        keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.asarray(indices))
         return _sample_keys(self, p, keys)
+
+    def _check_bodies(self, p: Pendulum) -> None:
+        for nm, d in self.dists.items():
+            for field in ("low", "high"):
+                shape = jnp.shape(getattr(d, field))
+                if shape not in ((), (p.n,)):
+                    raise ValueError(
+                        f"dists[{nm!r}]: its {field} has shape {shape}; the pendulum has "
+                        f"n = {p.n} bodies (use a scalar or shape ({p.n},))."
+                    )
 
     def corners(self, p: Pendulum) -> tuple[dict, Pendulum]:
         """Four corners of the parameter box around `p`: every body at its lower bounds, every
         body at its upper bounds, and the two alternating patterns (low-high-low..., and its
         mirror), as `(values, batched_pendulum)` like `sample`. Needs finite bounds."""
+        self._check_bodies(p)
         signs = np.stack([np.ones(p.n), -np.ones(p.n), (-1.0) ** np.arange(p.n),
                           -((-1.0) ** np.arange(p.n))])  # fmt: skip
         vals = {}

@@ -91,7 +91,7 @@ def test_polygon_bad_input():
         px.polygon_body(sq, [0, 0], [0, 0], 1, 1)
     with pytest.raises(ValueError, match="centre of mass"):
         px.polygon_body(sq, [0.5, 0.5], [0, 0], 1, 1)
-    with pytest.raises(ValueError, match="zero area"):
+    with pytest.raises(ValueError, match="folds back"):  # collinear: zero area
         px.polygon_body([[0, 0], [1, 0], [2, 0]], [0, 0], [1, 0], 1, 1)
     with pytest.raises(ValueError, match="vertices"):
         px.polygon_body([[0, 0], [1, 0]], [0, 0], [1, 0], 1, 1)

@@ -94,7 +94,7 @@ def test_bad_arguments_exit_nonzero(argv, capsys):
 def test_sweep_writes_the_report(tmp_path):
     out = tmp_path / "sweep"
     argv = ["sweep", "--samples", "5", "--chunk", "3", "--t1", "1.0", "--out", str(out),
-            "--no-progress"]  # fmt: skip
+            "--quiet"]  # fmt: skip
     assert main(argv) == 0
     for f in ("sweep.npz", "summary.json", "histograms.png", "worst_sample_tracking.png"):
         assert (out / f).is_file() and (out / f).stat().st_size > 0, f
@@ -109,4 +109,6 @@ def test_sweep_writes_the_report(tmp_path):
     assert np.all(np.abs(z["param_density"] - 7850.0) <= 150.0)
     score = np.maximum(z["max_abs_e"] / s["bound_e"], z["max_abs_edot"] / s["bound_edot"])
     assert s["worst_sample"]["index"] == int(np.argmax(score))
-    assert main(["sweep", "--samples", "0", "--out", str(out)]) != 0
+    with pytest.raises(SystemExit) as err:
+        main(["sweep", "--samples", "0", "--out", str(out)])
+    assert err.value.code == 2

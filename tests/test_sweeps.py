@@ -1,5 +1,6 @@
 """Monte-Carlo sweeps: batching, determinism, device/process invariance, failures, chunking."""
 
+import json
 import os
 import socket
 import subprocess
@@ -136,15 +137,72 @@ def test_results_do_not_depend_on_devices_or_processes(tmp_path):
         assert pr.returncode == 0, err[-2000:]
     a, b, c = (np.load(f) for f in (one, two_dev, two_proc))
     assert int(a["devices"]) == 1 and int(b["devices"]) == 2 and int(c["processes"]) == 2
-    # the draws and flags are bit-identical; the numbers agree to a few ulp (measured: one value
-    # of 70 differs, by 1 ulp, between the single-device and the 2-device SPMD program, which
-    # XLA compiles and fuses separately)
-    for k in ("success", "within_bounds", "p_density", "steps"):
+    # every device runs the same compiled single-device program: bit-identical
+    for k in ("success", "within_bounds", "p_density", *KEYS):
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
         np.testing.assert_array_equal(a[k], c[k], err_msg=k)
-    for k in KEYS:
-        np.testing.assert_allclose(a[k], b[k], rtol=1e-12, atol=0, err_msg=k)
-        np.testing.assert_allclose(a[k], c[k], rtol=1e-12, atol=0, err_msg=k)
+
+
+def _cli_sweep(out, env):
+    cmd = [sys.executable, "-m", "pendax._cli", "sweep", "--samples", "80", "--seed", "3",
+           "--case", "i", "--no-figures", "--quiet", "--out", str(out)]  # fmt: skip
+    return subprocess.run(cmd, env={**os.environ, **env}, capture_output=True, text=True,
+                          timeout=900)  # fmt: skip
+
+
+def test_cli_sweep_does_not_depend_on_the_device_count_in_the_paper_setting(tmp_path):
+    """The paper's system (n = 10, 25 s), the CLI and its default chunk (64 per device): 80
+    samples on one device (two chunks) and on two forced host devices (one chunk split in two)
+    give bit-identical per-sample results. (With an SPMD `shard_map` over the devices, step
+    counts differed by up to 36 and max |e_a| by 2.8e-3 relative.)"""
+    r1 = _cli_sweep(tmp_path / "one", {})
+    assert r1.returncode == 0, r1.stderr[-2000:]
+    r2 = _cli_sweep(tmp_path / "two", {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
+    assert r2.returncode == 0, r2.stderr[-2000:]
+    a, b = (np.load(tmp_path / d / "sweep.npz") for d in ("one", "two"))
+    assert json.loads((tmp_path / "two" / "summary.json").read_text())["devices"] == 2
+    assert json.loads((tmp_path / "one" / "summary.json").read_text())["devices"] == 1
+    assert set(a.files) == set(b.files) and "steps" in a.files
+    for k in a.files:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+
+
+def test_cli_sweep_runs_as_two_processes_from_the_command_line(tmp_path):
+    """`pendax sweep --coordinator ... --num-processes 2 --process-id I` (the README's
+    two-process example on one machine) gives the one-process results, bit for bit."""
+    base = ["--samples", "8", "--chunk", "2", "--t1", "0.5", "--seed", "11", "--no-figures",
+            "--quiet"]  # fmt: skip
+    cmd = [sys.executable, "-m", "pendax._cli", "sweep", *base]
+    one = subprocess.run([*cmd, "--out", str(tmp_path / "one")], capture_output=True, text=True,
+                         timeout=900)  # fmt: skip
+    assert one.returncode == 0, one.stderr[-2000:]
+    port = _free_port()
+    procs = [
+        subprocess.Popen(
+            [
+                *cmd,
+                "--out",
+                str(tmp_path / "two"),
+                "--coordinator",
+                f"127.0.0.1:{port}",
+                "--num-processes",
+                "2",
+                "--process-id",
+                str(i),
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )  # fmt: skip
+        for i in range(2)
+    ]
+    for pr in procs:
+        _, err = pr.communicate(timeout=900)
+        assert pr.returncode == 0, err[-2000:]
+    a, b = (np.load(tmp_path / d / "sweep.npz") for d in ("one", "two"))
+    assert json.loads((tmp_path / "two" / "summary.json").read_text())["processes"] == 2
+    for k in a.files:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
 
 def test_bad_input(small):
