@@ -15,6 +15,7 @@ if matplotlib.get_backend().lower() not in ("agg", "module://matplotlib_inline.b
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.animation import FuncAnimation, PillowWriter  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 from ._dynamics import hinge_positions  # noqa: E402
 from ._pendulum import Pendulum  # noqa: E402
@@ -144,6 +145,8 @@ def _frame_limits(ax, p):
     ax.set_ylim(-r, r)
     ax.set_aspect("equal")
     ax.grid(alpha=0.2)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
 
 
 def plot_configuration(p: Pendulum, theta, title="Configuration", path=None):
@@ -268,6 +271,7 @@ def plot_sweep(result, title="Monte-Carlo sweep", path=None):
         ax.set_xscale("log")
         ax.set_xlabel(lab)
         ax.set_ylabel("samples")
+        ax.yaxis.set_major_locator(MaxNLocator(integer=True))
         ax.legend(fontsize=8)
     b = st["beta_required"][ok]
     bins = np.logspace(
@@ -277,6 +281,8 @@ def plot_sweep(result, title="Monte-Carlo sweep", path=None):
     axes[2].axvline(result.beta, color="r", ls="--", label=f"β used = {result.beta:g}")
     axes[2].set_xscale("log")
     axes[2].set_xlabel("β required by Eq. (53)")
+    axes[2].set_ylabel("samples")
+    axes[2].yaxis.set_major_locator(MaxNLocator(integer=True))
     axes[2].legend(fontsize=8)
     fig.suptitle(f"{title}: {ok.sum()}/{len(ok)} succeeded, "
                  f"{np.mean(st['within_bounds'] & ok):.1%} within bounds")  # fmt: skip

@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import random_pendulum
+from helpers import random_pendulum, rel_err
 
 import pendax as px
 
@@ -53,11 +53,6 @@ def _kkt(M, Q, A, b, N):
     return np.linalg.solve(K, rhs)[:n], C
 
 
-def _rel(a, b):
-    a, b = np.asarray(a), np.asarray(b)
-    return np.max(np.abs(a - b)) / max(np.max(np.abs(b)), 1e-300)
-
-
 # --------------------------------------------------------------------------------------------
 # Eq. (34) with N = M^-1 is Eq. (36)
 # --------------------------------------------------------------------------------------------
@@ -77,14 +72,14 @@ def test_eq34_with_inverse_mass_is_eq36(rng, n):
         q36 = A * (b - A @ np.linalg.solve(M, Q)) / (A @ np.linalg.solve(M, A))
         qc_none, _ = px.fundamental_control(jnp.asarray(M), jnp.asarray(Q), A, b)
         qc_n, _ = px.fundamental_control(jnp.asarray(M), jnp.asarray(Q), A, b, N=Minv)
-        assert _rel(qc_none, q36) <= 1e-10
-        assert _rel(qc_n, qc_none) <= 1e-10
+        assert rel_err(qc_none, q36) <= 1e-10
+        assert rel_err(qc_n, qc_none) <= 1e-10
         # and through the controller
         c_none = px.LyapunovController(V, delta=0.0)(p, theta, thetadot)
         c_n = px.LyapunovController(V, N=Minv, delta=0.0)
         # a constant N = M^-1(theta) only equals M^-1 at this theta
-        assert _rel(c_n(p, theta, thetadot), c_none) <= 1e-10
-        assert _rel(c_none, q36) <= 1e-10
+        assert rel_err(c_n(p, theta, thetadot), c_none) <= 1e-10
+        assert rel_err(c_none, q36) <= 1e-10
 
 
 # --------------------------------------------------------------------------------------------
@@ -95,7 +90,7 @@ def test_eq34_with_inverse_mass_is_eq36(rng, n):
 def _check_min_cost(rng, qc, M, Q, A, b, N):
     qk, C = _kkt(M, Q, A, b, N)
     qc = np.asarray(qc)
-    assert _rel(qc, qk) <= 1e-9, (qc, qk)
+    assert rel_err(qc, qk) <= 1e-9, (qc, qk)
     # feasible
     np.testing.assert_allclose(
         C @ (qc + Q), np.atleast_1d(b), rtol=1e-9, atol=1e-9 * np.abs(C @ Q).max()
@@ -161,7 +156,7 @@ def test_redundant_constraints_pseudo_inverse(rng):
             jnp.asarray(M), jnp.asarray(Q), np.stack([a, 2 * a]), np.array([b, 2 * b]), N=N
         )
         assert np.all(np.isfinite(np.asarray(lam2)))
-        assert _rel(q2, q1) <= 1e-9
+        assert rel_err(q2, q1) <= 1e-9
     # Tikhonov-guarded multi-row value against its formula
     A = rng.normal(size=(2, n))
     bb = rng.normal(size=2)
@@ -171,8 +166,8 @@ def test_redundant_constraints_pseudo_inverse(rng):
     r = bb - A @ np.linalg.solve(M, Q)
     lam_ref = np.linalg.solve(K @ K + mu**2 * np.eye(2), K @ r)
     qc, lam = px.fundamental_control(jnp.asarray(M), jnp.asarray(Q), A, bb, mu=mu)
-    assert _rel(lam, lam_ref) <= 1e-10
-    assert _rel(qc, A.T @ lam_ref) <= 1e-10
+    assert rel_err(lam, lam_ref) <= 1e-10
+    assert rel_err(qc, A.T @ lam_ref) <= 1e-10
     # single row: λ = k r / (k² + mu²)
     k = a @ np.linalg.solve(M, a)
     r1 = b - a @ np.linalg.solve(M, Q)
@@ -202,7 +197,7 @@ def test_state_dependent_N_is_kkt_minimum(rng):
         _check_min_cost(rng, qc, M, Q, A, b, N)
         # it really depends on theta: a constant N frozen elsewhere gives another force
         other = px.LyapunovController(V, N=np.asarray(N_of(jnp.asarray(theta) + 0.7)), delta=0.0)
-        assert _rel(other(p, theta, thetadot), qc) > 1e-6
+        assert rel_err(other(p, theta, thetadot), qc) > 1e-6
 
 
 def test_kkt_check_detects_wrong_sign(rng):
@@ -216,10 +211,10 @@ def test_kkt_check_detects_wrong_sign(rng):
     N = _random_spd(rng, n)
     qc, _ = px.fundamental_control(jnp.asarray(M), jnp.asarray(Q), A, b, N=N)
     qk, _ = _kkt(M, Q, A, b, N)
-    assert _rel(qc, qk) <= 1e-9
-    assert _rel(-np.asarray(qc), qk) > 1e-3
+    assert rel_err(qc, qk) <= 1e-9
+    assert rel_err(-np.asarray(qc), qk) > 1e-3
     qc_other, _ = px.fundamental_control(jnp.asarray(M), jnp.asarray(Q), A, b, N=np.eye(n))
-    assert _rel(qc_other, qk) > 1e-3
+    assert rel_err(qc_other, qk) > 1e-3
 
 
 # --------------------------------------------------------------------------------------------
@@ -542,7 +537,7 @@ def test_numerical_inverse_mass_accepted_as_N():
     V = px.QuadraticLyapunov(np.pi, n=10)
     ctrl = px.LyapunovController(V, N=Minv)
     ref = px.LyapunovController(V)(p, theta, thetadot)
-    assert _rel(ctrl(p, theta, thetadot), ref) <= 1e-10
+    assert rel_err(ctrl(p, theta, thetadot), ref) <= 1e-10
 
 
 def test_default_delta():

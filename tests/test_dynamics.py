@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import random_pendulum
+from helpers import random_pendulum, rel_err
 
 import pendax as px
 
@@ -38,10 +38,6 @@ def euler_lagrange_terms(p, theta, thetadot):
     dLdqd = lambda th: jax.grad(lagrangian, argnums=2)(p, th, thetadot)
     h = jax.jacfwd(dLdqd)(theta) @ thetadot - jax.grad(lagrangian, argnums=1)(p, theta, thetadot)
     return M, h
-
-
-def rel_err(a, b):
-    return float(jnp.max(jnp.abs(a - b)) / jnp.max(jnp.abs(b)))
 
 
 @pytest.mark.parametrize("n", [1, 2, 3, 5, 8, 12])
