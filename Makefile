@@ -26,7 +26,7 @@ NO_PYTHON := $(NEED_PYTHON) and none was found (tried python3.14, python3.13, py
 # an existing venv whose Python is < 3.12 or no longer runs is rebuilt
 VENV_STALE := $(shell [ -e $(VENV) ] && ! $(PY) $(PY_OK) >/dev/null 2>&1 && echo stale)
 
-.PHONY: venv reproduce reproduce-all test lint bench bench-quick clean FORCE
+.PHONY: venv reproduce reproduce-all test test-fast lint bench bench-quick clean FORCE
 
 $(VENV)/.installed: pyproject.toml $(CONSTRAINTS) $(if $(VENV_STALE),FORCE)
 	@if ! $(PY) $(PY_OK) >/dev/null 2>&1; then \
@@ -58,6 +58,11 @@ reproduce-all: venv
 test: venv
 	$(PY) -m ruff check pendax tests benchmarks notebooks
 	$(PY) -m pytest $(ARGS)
+
+# everyday tier: the unit and physics tests, no paper-scale solve or subprocess (CI runs `test`)
+test-fast: venv
+	$(PY) -m ruff check pendax tests benchmarks notebooks
+	$(PY) -m pytest -m "not slow" $(ARGS)
 
 lint: venv
 	$(PY) -m ruff check pendax tests benchmarks notebooks

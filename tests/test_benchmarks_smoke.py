@@ -15,10 +15,13 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # `pytest` (not `python -m pytest`) does not add the root
     sys.path.insert(0, str(ROOT))
 
-pytestmark = pytest.mark.skipif(
-    importlib.util.find_spec("scipy") is None,
-    reason="scipy is not installed: the benchmark baselines need it (pip install '.[bench]')",
-)
+pytestmark = [
+    pytest.mark.skipif(
+        importlib.util.find_spec("scipy") is None,
+        reason="scipy is not installed: the benchmark baselines need it (pip install '.[bench]')",
+    ),
+    pytest.mark.slow,
+]
 
 
 def test_quick_kernel_writes_json(tmp_path):

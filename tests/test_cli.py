@@ -7,6 +7,8 @@ import pytest
 
 from pendax._cli import main
 
+pytestmark = pytest.mark.slow  # paper-scale solves or subprocesses: not in `make test-fast`
+
 NOMINAL_FILES = [
     "angles.png", "errors.png", "lyapunov.png", "torques.png", "final_configuration.png",
     "singular_manifold.png", "swing_up.gif", "trajectory.npz", "summary.json",

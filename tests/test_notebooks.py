@@ -7,6 +7,8 @@ import nbformat
 import pytest
 from nbclient import NotebookClient
 
+pytestmark = pytest.mark.slow  # paper-scale solves or subprocesses: not in `make test-fast`
+
 NOTEBOOKS = sorted((Path(__file__).parent.parent / "notebooks").glob("*.ipynb"))
 SMALL = {"PENDAX_NOTEBOOK_T1": "3.0", "PENDAX_NOTEBOOK_SAMPLES": "16", "MPLBACKEND": "Agg"}
 

@@ -15,8 +15,11 @@ import diffrax
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import pendax as px
+
+pytestmark = pytest.mark.slow  # paper-scale solves or subprocesses: not in `make test-fast`
 
 _TWO_FACTORISATIONS = textwrap.dedent(
     """

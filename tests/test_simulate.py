@@ -15,6 +15,8 @@ import pytest
 
 import pendax as px
 
+pytestmark = pytest.mark.slow  # paper-scale solves or subprocesses: not in `make test-fast`
+
 CASES = {"i": np.pi, "ii": 5 * np.pi / 4, "iii": 3 * np.pi}
 GAINS = dict(a1=1.0, a2=1.0, a12=0.5)  # α = 2 a12 / a2 = 1
 

@@ -13,6 +13,8 @@ import pytest
 
 import pendax as px
 
+pytestmark = pytest.mark.slow  # paper-scale solves or subprocesses: not in `make test-fast`
+
 HERE = Path(__file__).parent
 KEYS = (
     "max_abs_e",
@@ -250,6 +252,7 @@ def px_key(i):
 _MEMORY_SCRIPT = """
 import resource, sys
 import pendax as px
+
 case = px.paper_case("i", n=3)
 res = px.sweep(case.p, case.controller, case.smc, case.theta0, px.paper_uncertainty(3), int(sys.argv[1]),
                seed=0, t1=0.3, chunk_size=4, max_steps=20_000)

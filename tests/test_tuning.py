@@ -15,6 +15,8 @@ import pytest
 import pendax as tu
 from pendax._tuning import _check_iteration
 
+pytestmark = pytest.mark.slow  # paper-scale solves or subprocesses: not in `make test-fast`
+
 N, T = 3, 0.5  # before the A = 0 grazing (t* ~ 0.64 s): the trajectory is smooth
 # AD vs central FD, relative (the bound). Measured: nominal ~1e-8, uncertain <= 8e-6.
 GRAD_RTOL = 1e-5

@@ -11,6 +11,8 @@ import pytest
 
 import pendax as px
 
+pytestmark = pytest.mark.slow  # paper-scale solves or subprocesses: not in `make test-fast`
+
 CASES = {"i": np.pi, "ii": 5 * np.pi / 4, "iii": 3 * np.pi}
 
 
