@@ -175,3 +175,16 @@ def test_hinges_far_outside_the_body_are_refused():
     body = px.polygon_body(sq, [0.5, 1.0], [0.5, 0.0], 0.01, 7850.0)  # on the edges: fine
     assert body.l == pytest.approx(1.0)
     px.polygon_body(sq, [0.5, 1.1], [0.5, 0.0], 0.01, 7850.0)  # a lug just outside: fine
+
+
+def test_phases_on_stderr_quiet_silences_them_and_progress_keeps_the_timings(tmp_path, capsys):
+    argv = ["reproduce", "--t1", "0.3", "--no-figures"]
+    assert main([*argv, "--out", str(tmp_path / "a"), "--progress"]) == 0
+    err = capsys.readouterr().err
+    for phase in ("progress meter", "compile + solve", "solve again, timed"):
+        assert phase in err, phase
+    s = json.loads((tmp_path / "a" / "case_i" / "summary.json").read_text())
+    # the timed run reuses the compiled solve: it is far shorter than the compilation
+    assert s["wall_time_s"] < 0.5 * s["compile_time_s"], s
+    assert main([*argv, "--out", str(tmp_path / "b"), "--quiet"]) == 0
+    assert capsys.readouterr().err == ""
