@@ -171,10 +171,13 @@ def per_call(fn: Callable[[], Any], block: Callable[[Any], Any], min_time=0.2, b
 
 # ---------------------------------------------------------------- records
 def _clean(x):
-    """JSON-safe: numpy scalars/arrays -> Python, NaN/inf -> None."""
+    """JSON-safe: numpy scalars/arrays and JAX arrays (e.g. a result's `stats`) -> Python,
+    NaN/inf -> None."""
     try:
         import numpy as np
 
+        if hasattr(x, "__jax_array__") or type(x).__module__.startswith("jax"):
+            x = np.asarray(x)
         if isinstance(x, np.generic):
             x = x.item()
         elif isinstance(x, np.ndarray):
