@@ -105,6 +105,18 @@ def _summary_nominal(case, res, res_timed, compile_s, args, solver_name, a2):
     }
 
 
+def _write_run(out: Path, root: Path, summary: dict, arrays: dict) -> None:
+    """`trajectory.npz` and `summary.json` of one run, atomically."""
+    arrays = {k: np.asarray(v) for k, v in arrays.items()}
+    write_atomic(out / "trajectory.npz", lambda tmp: np.savez(tmp, **arrays), root)
+    write_json(out / "summary.json", summary, root)
+
+
+def _figure_writer(out: Path, root: Path):
+    """`fig(name, plot, *args, **kw)`: `plot(*args, **kw, path=tmp)` written atomically."""
+    return lambda name, f, *a, **k: write_atomic(out / name, lambda tmp: f(*a, **k, path=tmp), root)
+
+
 def _timed_runs(run, args, log, what):
     """`run(progress)` once with diffrax's progress meter if asked, then compiled + solved and
     solved again for the timing (same flags, so the timed run never recompiles)."""
@@ -129,20 +141,16 @@ def _run_nominal(px, case, args, out: Path, root: Path, log):
     summary = _summary_nominal(case, res, timed, compile_s, args, "Rodas5P", a2)
     summary["meta"] = run_metadata(NOMINAL_UNITS, args.command_line)
     arrays = dict(
-        t=np.asarray(res.t), theta=np.asarray(res.theta), thetadot=np.asarray(res.thetadot),
-        Qc=np.asarray(res.Q_c), V=np.asarray(res.V), norm_A=np.asarray(res.norm_A),
-        lam=np.asarray(res.lam),
+        t=res.t, theta=res.theta, thetadot=res.thetadot, Qc=res.Q_c, V=res.V, norm_A=res.norm_A,
+        lam=res.lam,
     )  # fmt: skip
-    write_atomic(out / "trajectory.npz", lambda tmp: np.savez(tmp, **arrays), root)
-    write_json(out / "summary.json", summary, root)
+    _write_run(out, root, summary, arrays)
     if not args.no_figures:
         from . import plots as pl
 
         log(f"{tag}: figures")
         tag = f"Case ({case.name})"
-        fig = lambda name, f, *a, **k: write_atomic(
-            out / name, lambda tmp: f(*a, **k, path=tmp), root
-        )
+        fig = _figure_writer(out, root)
         fig("angles.png", pl.plot_angles, res.t, res.theta, f"{tag}: angles")
         fig(
             "errors.png", pl.plot_errors, res.t, res.theta, case.theta_final, title=f"{tag}: errors"
@@ -203,22 +211,17 @@ def _run_uncertain(px, case, args, out: Path, root: Path, log):
     }
     summary["meta"] = run_metadata(UNCERTAIN_UNITS, args.command_line)
     arrays = dict(
-        t=np.asarray(res.t), theta=np.asarray(res.theta), thetadot=np.asarray(res.thetadot),
-        theta_a=np.asarray(res.theta_a), thetadot_a=np.asarray(res.thetadot_a),
-        e=np.asarray(res.e), edot=np.asarray(res.edot), Qc=np.asarray(res.Q_c),
-        Qu=np.asarray(res.Q_u), V=np.asarray(res.V), V_a=np.asarray(res.V_a),
-        beta_required=np.asarray(res.beta_required),
+        t=res.t, theta=res.theta, thetadot=res.thetadot, theta_a=res.theta_a,
+        thetadot_a=res.thetadot_a, e=res.e, edot=res.edot, Qc=res.Q_c, Qu=res.Q_u, V=res.V,
+        V_a=res.V_a, beta_required=res.beta_required,
     )  # fmt: skip
-    write_atomic(out / "trajectory.npz", lambda tmp: np.savez(tmp, **arrays), root)
-    write_json(out / "summary.json", summary, root)
+    _write_run(out, root, summary, arrays)
     if not args.no_figures:
         from . import plots as pl
 
         log(f"case ({case.name}) uncertain: figures")
         tag = f"Case ({case.name}), actual system"
-        fig = lambda name, f, *a, **k: write_atomic(
-            out / name, lambda tmp: f(*a, **k, path=tmp), root
-        )
+        fig = _figure_writer(out, root)
         fig("angles.png", pl.plot_angles, res.t, res.theta_a, f"{tag}: angles", sym=r"\theta_{a}")
         fig("tracking_errors.png", pl.plot_tracking, res.t, res.e, res.edot, bound_e, bound_edot,
             title=f"{tag}: tracking errors")  # fmt: skip

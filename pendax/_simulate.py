@@ -105,7 +105,10 @@ def _check_tolerances(rtol, atol, t1):
 def _default_ts(t1: float, dt_save: float) -> np.ndarray:
     k = int(np.floor(t1 / dt_save + 1e-9))
     ts = np.arange(k + 1) * dt_save
-    return ts if ts[-1] == t1 else np.append(ts, t1)
+    if t1 - ts[-1] <= 1e-9 * dt_save:  # the grid reaches t1 up to round-off: end exactly on it
+        ts[-1] = t1
+        return ts
+    return np.append(ts, t1)
 
 
 @eqx.filter_jit

@@ -178,7 +178,7 @@ def test_hinges_far_outside_the_body_are_refused():
 
 
 def test_phases_on_stderr_quiet_silences_them_and_progress_keeps_the_timings(tmp_path, capsys):
-    argv = ["reproduce", "--t1", "0.3", "--no-figures"]
+    argv = ["reproduce", "--t1", "0.35", "--no-figures"]  # a t1 no other test compiles
     assert main([*argv, "--out", str(tmp_path / "a"), "--progress"]) == 0
     err = capsys.readouterr().err
     for phase in ("progress meter", "compile + solve", "solve again, timed"):
@@ -188,3 +188,12 @@ def test_phases_on_stderr_quiet_silences_them_and_progress_keeps_the_timings(tmp
     assert s["wall_time_s"] < 0.5 * s["compile_time_s"], s
     assert main([*argv, "--out", str(tmp_path / "b"), "--quiet"]) == 0
     assert capsys.readouterr().err == ""
+
+
+@pytest.mark.parametrize("t1", [0.35, 0.3, 1.5, 0.07, 0.355, 25.0])
+def test_default_save_grid_increases_and_ends_on_t1(t1):
+    """0.35 s used to give a grid ending 0.35000000000000003, 0.35 (not increasing)."""
+    from pendax._simulate import _default_ts
+
+    ts = _default_ts(t1, 0.01)
+    assert np.all(np.diff(ts) > 0) and ts[-1] == t1 and ts[0] == 0.0
