@@ -192,7 +192,7 @@ def _run_uncertain(px, case, args, out: Path, root: Path, log):
         **{k: int(v) for k, v in timed.stats.items()},
         "wall_time_s": timed.wall_time_s,
         "compile_time_s": compile_s,
-        "densities_actual": list(map(float, px.PAPER_ACTUAL_DENSITIES[: case.p.n])),
+        "densities_actual": (np.asarray(case.p_actual.m / case.p.m) * px.PAPER_DENSITY).tolist(),
         "epsilon": float(smc.eps),
         "k": float(smc.k),
         "beta": float(smc.beta),
@@ -239,7 +239,7 @@ def _reproduce(args) -> int:
     cases = ["i", "ii", "iii"] if args.case == "all" else [args.case]
     out = prepare_folder(args.out, args.force)
     for name in cases:
-        case = px.paper_case(name, start=args.start, delta=args.delta, guard=args.guard)
+        case = px.paper_case(name, n=args.n, start=args.start, delta=args.delta, guard=args.guard)
         log(f"case ({name}): theta_f = {case.theta_final:.6f}, nominal closed loop")
         s = _run_nominal(px, case, args, out / f"case_{name}", out, log)
         print(
@@ -453,6 +453,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="how the A = 0 layer is treated: Tikhonov (default) or exact (A θ̈ = b kept to "
         "round-off; more steps)",
     )
+    r.add_argument("--n", type=_count, default=10,
+                   help="number of bodies (default 10, the paper's); from 12 on the dynamics "
+                   "and the controller run in O(n)")  # fmt: skip
     r.add_argument("--start", choices=["equilibrium", "zero"], default="equilibrium",
                    help="start at rest in the stable static equilibrium (paper) or at theta = 0")  # fmt: skip
     r.add_argument("--no-figures", action="store_true", help="write no figures (nor the GIF)")

@@ -45,7 +45,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from ._dynamics import generalized_forces, mass_matrix, spd_solve
+from ._dynamics import generalized_forces, mass_matrix, spd_solve, use_chain
 from ._lyapunov import AbstractLyapunov, lyapunov_constraint
 from ._pendulum import Pendulum, _concrete
 
@@ -103,6 +103,14 @@ def fundamental_control(
     sol = spd_solve(M, rhs)
     z, W = sol[:, 0], sol[:, 1:]
     Y = A.T if N is None else spd_solve(N, W)
+    Q_c, lam, _ = _eq34(z, W, Y, A, b, mu, split, guard, lambda v: M @ v)
+    return Q_c, lam
+
+
+def _eq34(z, W, Y, A, b, mu, split, guard, product):
+    r"""Eq. (34) from the solves $z = M^{-1}Q$, $W = M^{-1}A^T$, $Y = N^{-1}W$; `product(v)`
+    is $Mv$ (exact guard only). Returns `(Q_c, lam, sigma)`, `sigma` None unless the exact
+    guard is on."""
     K = W.T @ Y
     r = b - A @ z if split is None else A @ (split[0] - z) + split[1]
     mu2 = jnp.asarray(mu, dtype=jnp.float64) ** 2
@@ -111,11 +119,11 @@ def fundamental_control(
         lam = _safe_ratio(k * r[0], k * k + mu2)[None]
         if split is not None and guard == "exact":
             sigma = _safe_ratio(mu2, k * k + mu2)
-            return Y @ lam + sigma * (M @ (split[0] - z)), lam
+            return Y @ lam + sigma * product(split[0] - z), lam, sigma
     else:
         K = 0.5 * (K + K.T)
         lam = _tikhonov(K, r, mu2)
-    return Y @ lam, lam
+    return Y @ lam, lam, None
 
 
 def _tikhonov(K: Array, r: Array, mu2: Array) -> Array:
@@ -154,7 +162,10 @@ class LyapunovController(eqx.Module):
       $\mu = \delta V$; `delta = 0` disables it;
     - `guard`: `"tikhonov"` (default) or `"exact"` (hand over to the constraint-preserving
       force inside the layer, so $A\ddot\theta = b$ holds to round-off; Eq. 35's V only;
-      module docstring).
+      module docstring);
+    - `method`: `"auto"` (default), `"dense"` or `"chain"`: with `N = None`, the O(n) route
+      (`pendax._chain`) from `pendax._dynamics.CHAIN_MIN_N` bodies on (`"auto"`), never
+      (`"dense"`, Eqs. 4-8 and Cholesky) or always (`"chain"`); a given N is always dense.
     """
 
     V: AbstractLyapunov
@@ -163,11 +174,13 @@ class LyapunovController(eqx.Module):
         default=1e-15, converter=lambda x: jnp.asarray(x, jnp.float64)
     )
     guard: str = eqx.field(default="tikhonov", static=True)
+    method: str = eqx.field(default="auto", static=True)
 
     def __check_init__(self):
         if not isinstance(self.V, AbstractLyapunov):
             raise ValueError("V: must be an AbstractLyapunov (e.g. QuadraticLyapunov).")
         _check_guard(self.guard)
+        use_chain(1, self.method)  # validates the method
         c = _concrete(self.delta)
         if c is not None and not (c.shape == () and np.isfinite(c) and c >= 0):
             raise ValueError(f"delta: must be a non-negative scalar, got {c}.")
@@ -198,6 +211,8 @@ class LyapunovController(eqx.Module):
         """The controller's quantities at one state (see `ControlDiagnostics`)."""
         theta = jnp.asarray(theta, dtype=jnp.float64)
         thetadot = jnp.asarray(thetadot, dtype=jnp.float64)
+        if self.N is None and use_chain(theta.shape[-1], self.method):
+            return self._diagnostics_chain(p, theta, thetadot)
         M = mass_matrix(p, theta)
         Q = generalized_forces(p, theta, thetadot)
         v = self.V(theta, thetadot)
@@ -210,6 +225,31 @@ class LyapunovController(eqx.Module):
                 Q_c, ~jnp.all(jnp.isfinite(Q_c)), "N(theta) is not SPD (Q_c is not finite)."
             )
         thetadd = spd_solve(M, Q + Q_c)
+        norm_A = jnp.sqrt(jnp.sum(A**2) + 1e-300)
+        return ControlDiagnostics(v, A, b, norm_A, lam[0], Q_c, thetadd, A @ thetadd - b)
+
+    def _diagnostics_chain(self, p, theta, thetadot):
+        r"""Eq. (36) in O(n): one chain solve $M^{-1}[Q, A^T]$ and, by linearity,
+        $\ddot\theta = M^{-1}(Q + Q^C) = z + W\lambda\ (+\,\sigma(g - z))$ with no second
+        solve; the exact guard's $M(g - z)$ is `_chain` `mass_matrix_product`."""
+        from . import _chain  # lazily: _chain imports pendax._dynamics
+
+        gen = _chain._generators(p, theta)
+        Q = _chain._forces(p, thetadot, gen)
+        v = self.V(theta, thetadot)
+        A, b = lyapunov_constraint(self.V, theta, thetadot)
+        split = self.V.constraint_split(theta, thetadot)
+        A2, b1 = jnp.atleast_2d(A), jnp.atleast_1d(b)
+        sol = _chain._solve_with(gen, jnp.concatenate([Q[:, None], A2.T], axis=1))
+        z, W = sol[:, 0], sol[:, 1:]
+
+        def product(w):
+            return _chain._product(gen, w[:, None])[:, 0]
+
+        Q_c, lam, sigma = _eq34(z, W, A2.T, A2, b1, self.delta * v, split, self.guard, product)
+        thetadd = z + W @ lam
+        if sigma is not None:
+            thetadd = thetadd + sigma * (split[0] - z)
         norm_A = jnp.sqrt(jnp.sum(A**2) + 1e-300)
         return ControlDiagnostics(v, A, b, norm_A, lam[0], Q_c, thetadd, A @ thetadd - b)
 

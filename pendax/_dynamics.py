@@ -9,6 +9,8 @@ Python loop) and jitted; batch them with `jax.vmap`.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
@@ -30,9 +32,32 @@ __all__ = [
     "potential_energy",
     "energy",
     "dissipation_rate",
+    "CHAIN_MIN_N",
+    "METHODS",
     "hinge_positions",
     "cm_positions",
 ]
+
+
+METHODS = ("auto", "dense", "chain")
+
+# Smallest n at which `method="auto"` takes the O(n) route (`pendax._chain`) in
+# `forward_dynamics` and the Eq. (36) controller; the dense Eqs. (4)-(8) below it. Measured
+# (2-core CPU, best of 200 calls): the O(n) forward dynamics is faster from n = 2 batched
+# (n = 10: 1.1 vs 5.0 us/state, batch 256) and n = 5 single; the closed-loop RHS Jacobian
+# (what a Rodas5P step is bound by), chain vs dense: 63 vs 93 us at n = 6, 67 vs 82 at 10,
+# 91 vs 95 at 16, 188 vs 722 at 24, 215 vs 1381 at 32. That gain below n ~ 16 is within the
+# noise, so n <= 11 (the paper's n = 10 cases) stays on the dense reference and keeps its
+# results bit for bit. Read at trace time: changing it does not re-trace compiled functions.
+CHAIN_MIN_N = 12
+
+
+def use_chain(n: int, method: str = "auto") -> bool:
+    """Whether `method` ("auto", "dense" or "chain") takes the O(n) route at `n` bodies
+    (`n` is a static shape: a Python decision, fine under `jit`)."""
+    if method not in METHODS:
+        raise ValueError(f"method: must be one of {METHODS}, got {method!r}.")
+    return method == "chain" or (method == "auto" and n >= CHAIN_MIN_N)
 
 
 def _mbar(m: Array) -> Array:
@@ -169,18 +194,26 @@ def spd_solve(a: Float[Array, "n n"], rhs: Float[Array, "n ..."]) -> Float[Array
     return x[:, 0] if vec else x
 
 
-@jax.jit
+@functools.partial(jax.jit, static_argnames="method")
 def forward_dynamics(
     p: Pendulum,
     theta: Float[ArrayLike, " n"],
     thetadot: Float[ArrayLike, " n"],
     tau: Float[ArrayLike, " n"] | None = None,
+    method: str = "auto",
 ) -> Float[Array, " n"]:
-    r"""Angular accelerations $\ddot\theta = M^{-1}(Q + \tau)$ (Eq. 29), by Cholesky.
+    r"""Angular accelerations $\ddot\theta = M^{-1}(Q + \tau)$ (Eq. 29).
 
     `tau` is the generalised control torque ($Q^C$, or $Q^C + Q^u$), zero if omitted.
+    `method="dense"`: $M$ and $Q$ of Eqs. (4)-(8) and Cholesky, $O(n^3)$; `"chain"`: the
+    O(n) route of `pendax._chain` (same values to rounding); `"auto"` (default): the chain
+    from `CHAIN_MIN_N` bodies on, dense below.
     """
     theta = jnp.asarray(theta, dtype=jnp.float64)
+    if use_chain(theta.shape[-1], method):
+        from . import _chain  # lazily: _chain imports this module
+
+        return _chain.forward_dynamics(p, theta, thetadot, tau)
     q = generalized_forces(p, theta, thetadot)
     if tau is not None:
         q = q + jnp.asarray(tau, dtype=jnp.float64)

@@ -34,6 +34,7 @@ __all__ = [
 ]
 
 GROUPS = ((1, 3, 5), (7, 9, 10))
+MAX_LINES = 10  # above this many bodies the time histories are colour maps (body index vs t)
 
 
 def _save(fig, path):
@@ -43,11 +44,41 @@ def _save(fig, path):
     return fig
 
 
-def _two_panels(t, y, groups, ylabel, sym, title, path=None, scale=1.0):
-    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8), sharex=True)
+def _groups(n, groups):
+    """The paper's groups where they fit (n = 10), else the bodies split in two halves."""
+    if groups is not GROUPS:
+        return groups
+    if n == 10:
+        return GROUPS
+    h = (n + 1) // 2
+    return tuple(range(1, h + 1)), tuple(range(h + 1, n + 1))
+
+
+def _body_map(ax, t, y, label, cmap, symmetric):
+    """`y` (time x body) as a colour map over t (s) and the body index, with a colour bar."""
+    n = y.shape[1]
+    lim = float(np.max(np.abs(y))) if y.size else 1.0
+    kw = dict(vmin=-lim, vmax=lim) if symmetric and lim > 0 else {}
+    mesh = ax.pcolormesh(t, np.arange(1, n + 1), y.T, shading="nearest", cmap=cmap,
+                         rasterized=True, **kw)  # fmt: skip
+    ax.figure.colorbar(mesh, ax=ax, label=label)
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("body index")
+    ax.yaxis.set_major_locator(MaxNLocator(integer=True))
+    return mesh
+
+
+def _two_panels(t, y, groups, ylabel, sym, title, path=None, scale=1.0, cmap="viridis",
+                symmetric=False):  # fmt: skip
     t = np.asarray(t)
     y = np.asarray(y) * scale
-    for ax, grp, tag in zip(axes, groups, "ab", strict=True):
+    if y.shape[1] > MAX_LINES:
+        fig, ax = plt.subplots(figsize=(8, 4))
+        _body_map(ax, t, y, f"${sym}$: {ylabel}", cmap, symmetric)
+        ax.set_title(title)
+        return _save(fig, path)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 3.8), sharex=True)
+    for ax, grp, tag in zip(axes, _groups(y.shape[1], groups), "ab", strict=True):
         for i in grp:
             if i <= y.shape[1]:
                 ax.plot(t, y[:, i - 1], label=f"${{{sym}}}_{{{i}}}$")
@@ -55,25 +86,36 @@ def _two_panels(t, y, groups, ylabel, sym, title, path=None, scale=1.0):
         ax.set_ylabel(ylabel)
         ax.set_title(f"({tag})")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
     fig.suptitle(title)
     return _save(fig, path)
 
 
 def plot_angles(t, theta, title="Angles", path=None, sym=r"\theta", groups=GROUPS):
-    """Angles in degrees of bodies 1, 3, 5 and 7, 9, 10 (Figs. 4, 7, 10, 13, 16, 20)."""
+    """Angles in degrees of bodies 1, 3, 5 and 7, 9, 10 (Figs. 4, 7, 10, 13, 16, 20); other
+    n <= 10: the bodies in two halves; n > 10: a colour map over body index and t."""
     return _two_panels(t, theta, groups, "angle (deg)", sym, title, path, scale=180 / np.pi)
 
 
 def plot_torques(t, Q, title="Control torques", path=None, sym="Q^C", groups=GROUPS):
-    """Torques (N m) at hinges 1, 3, 5 and 7, 9, 10 (Figs. 6, 9, 12, 15, 18, 22)."""
-    return _two_panels(t, Q, groups, "torque (N m)", sym, title, path)
+    """Torques (N m) at hinges 1, 3, 5 and 7, 9, 10 (Figs. 6, 9, 12, 15, 18, 22); other
+    n <= 10: the bodies in two halves; n > 10: a colour map over body index and t."""
+    return _two_panels(t, Q, groups, "torque (N m)", sym, title, path, cmap="RdBu_r",
+                       symmetric=True)  # fmt: skip
 
 
 def plot_errors(t, theta, theta_final, bodies=(1, 5, 10), title="Errors", path=None):
-    """Errors $e_i = \\theta_i - \\theta_i^{final}$ in degrees with a 20–25 s inset (Figs. 5a, 8a, 11a)."""
+    """Errors $e_i = \theta_i - \theta_i^{final}$ in degrees with a 20–25 s inset (Figs. 5a, 8a,
+    11a), of the `bodies` that exist; n > 10: a colour map over body index and t."""
     t = np.asarray(t)
     e = np.degrees(np.asarray(theta) - np.asarray(theta_final))
+    if e.shape[1] > MAX_LINES:
+        fig, ax = plt.subplots(figsize=(8, 4))
+        _body_map(ax, t, e, "$e$: error (deg)", "RdBu_r", True)
+        ax.set_title(title)
+        return _save(fig, path)
+    bodies = [i for i in bodies if i <= e.shape[1]] or list(range(1, e.shape[1] + 1))
     fig, ax = plt.subplots(figsize=(6.5, 4))
     for i in bodies:
         ax.plot(t, e[:, i - 1], label=f"$e_{{{i}}}$")
@@ -87,6 +129,8 @@ def plot_errors(t, theta, theta_final, bodies=(1, 5, 10), title="Errors", path=N
         for i in bodies:
             ins.plot(t[m], e[m, i - 1])
         ins.set_title("20–25 s", fontsize=8)
+        ins.set_xlabel("t (s)", fontsize=7)
+        ins.set_ylabel("error (deg)", fontsize=7)
         ins.tick_params(labelsize=7)
     ax.set_title(title)
     return _save(fig, path)
@@ -133,13 +177,15 @@ def _draw(ax, p, theta):
         for poly in _body_polygons(p, theta):
             artists += ax.fill(poly[:, 0], poly[:, 1], fc="#9ab", ec="#345", lw=0.8, alpha=0.85)
     artists += ax.plot(hinges[:, 0], hinges[:, 1], "--", color="0.3", lw=0.8)
-    artists += ax.plot(hinges[1:-1, 0], hinges[1:-1, 1], "o", color="C3", ms=3)
+    ms = 3 if p.n <= 30 else 1.5  # every hinge drawn; smaller marks on long chains
+    artists += ax.plot(hinges[1:-1, 0], hinges[1:-1, 1], "o", color="C3", ms=ms)
     artists += ax.plot([0], [0], "o", color="k", ms=7)
     artists += ax.plot(hinges[-1:, 0], hinges[-1:, 1], "D", color="C2", ms=6)
     return artists
 
 
 def _frame_limits(ax, p):
+    """Square limits of the reach of the whole chain, sum of l_i (every body inside)."""
     r = float(np.sum(np.asarray(p.l))) + 0.6
     ax.set_xlim(-r, r)
     ax.set_ylim(-r, r)
@@ -212,7 +258,7 @@ def plot_tracking(
         (axes[0], e, bound_e, "e_{a,%d}"),
         (axes[1], edot, bound_edot, r"\dot e_{a,%d}"),
     ):
-        for i in bodies:
+        for i in [i for i in bodies if i <= y.shape[1]]:
             ax.plot(t, y[:, i - 1], label=f"${name % i}$")
         ax.axhline(bnd, color="r", ls="--", lw=0.8, label="Eq. (45) bound")
         ax.axhline(-bnd, color="r", ls="--", lw=0.8)
@@ -222,6 +268,8 @@ def plot_tracking(
         ax.legend(fontsize=7)
     axes[0].set_title("(a) position error (rad)")
     axes[1].set_title("(b) velocity error (rad/s)")
+    axes[0].set_ylabel(r"$e_a$ (rad)")
+    axes[1].set_ylabel(r"$\dot e_a$ (rad/s)")
     fig.suptitle(title)
     return _save(fig, path)
 
