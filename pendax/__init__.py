@@ -16,10 +16,13 @@ except PackageNotFoundError:  # a source tree that was not installed
 
 jax.config.update("jax_enable_x64", True)
 
+from . import solvers as solvers
 from ._bodies import Body as Body
 from ._bodies import l_body as l_body
 from ._bodies import polygon_area_centroid_inertia as polygon_area_centroid_inertia
 from ._bodies import polygon_body as polygon_body
+from ._chain import mass_matrix_product as mass_matrix_product
+from ._chain import mass_matrix_solve as mass_matrix_solve
 from ._closed_loop import CoupledLoop as CoupledLoop
 from ._closed_loop import NominalLoop as NominalLoop
 from ._closed_loop import SimulationError as SimulationError
@@ -29,6 +32,7 @@ from ._control import ControlDiagnostics as ControlDiagnostics
 from ._control import LyapunovController as LyapunovController
 from ._control import SlidingModeController as SlidingModeController
 from ._control import fundamental_control as fundamental_control
+from ._dynamics import CHAIN_MIN_N as CHAIN_MIN_N
 from ._dynamics import cm_positions as cm_positions
 from ._dynamics import coriolis_matrix as coriolis_matrix
 from ._dynamics import cubic_damping as cubic_damping
@@ -77,7 +81,9 @@ from ._simulate import NominalResult as NominalResult
 from ._simulate import UncertainResult as UncertainResult
 from ._simulate import simulate as simulate
 from ._simulate import simulate_uncertain as simulate_uncertain
+from ._solver import ROS34PW2 as ROS34PW2
 from ._solver import AbstractRosenbrock as AbstractRosenbrock
+from ._solver import AbstractWMethod as AbstractWMethod
 from ._solver import Rodas4 as Rodas4
 from ._solver import Rodas5P as Rodas5P
 from ._solver import rosenbrock_stats as rosenbrock_stats

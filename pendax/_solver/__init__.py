@@ -1,4 +1,5 @@
-"""Stiff ODE solvers for diffrax: linearly-implicit Rosenbrock (Rodas) methods."""
+"""Stiff ODE solvers for diffrax: linearly-implicit Rosenbrock (Rodas) methods and Rosenbrock
+W-methods with Jacobian reuse (ROS34PW2)."""
 
 from .rosenbrock import (
     AbstractRosenbrock,
@@ -8,12 +9,16 @@ from .rosenbrock import (
     RosenbrockTableau,
     rosenbrock_stats,
 )
+from .wmethod import ROS34PW2, AbstractWMethod, WState
 
 __all__ = [
     "AbstractRosenbrock",
+    "AbstractWMethod",
+    "ROS34PW2",
     "Rodas4",
     "Rodas5P",
     "RosenbrockInterpolation",
     "RosenbrockTableau",
+    "WState",
     "rosenbrock_stats",
 ]

@@ -11,16 +11,21 @@ LU-factorised once per step. The coefficients (a, C, c, d, γ and the dense-outp
 are those of OrdinaryDiffEq.jl (SciML), `lib/OrdinaryDiffEqRosenbrock/src/
 rosenbrock_tableaus.jl` (`Rodas4Tableau`, `Rodas5PTableau`), with the stage structure of
 `rosenbrock_perform_step.jl` and the dense output of `rosenbrock_interpolants.jl` /
-`stiff_addsteps.jl`.
+`stiff_addsteps.jl`. The W-methods (`ROS34PW2`, any `J`) are in `wmethod.py`.
+
+The state may be any PyTree of real or complex floating arrays of one precision (float16 to
+float64): it is ravelled into one real vector (complex leaves as real and imaginary parts, so the
+vector field need not be holomorphic), stage times stay in the time dtype, and half-precision
+stage systems are factorised in float32 (LAPACK has no float16).
 """
 
 import dataclasses
+import warnings
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import diffrax
 import jax
-import jax.flatten_util as jfu
 import jax.numpy as jnp
 import jax.tree_util as jtu
 import lineax as lx
@@ -54,6 +59,10 @@ class RosenbrockTableau:
     - `b_error` (s,): `y1 - ŷ1 = Σ_i b_error_i U_i` (embedded method difference).
     - `H` (q, s): dense output; `k_l = Σ_i H_li U_i`, and with θ = (t - t0)/h,
       `y(θ) = (1-θ) y0 + θ (y1 + (1-θ)(k_0 + θ (k_1 + θ (... + θ k_{q-1}))))`.
+      `None` only while a tableau is being built (`from_alpha_gamma`).
+    - `order`, `embedded_order`: with the exact Jacobian.
+    - `w_order`, `w_embedded_order`: the orders kept with *any* matrix in place of the
+      Jacobian (a W-method); `None` for a method that needs the exact one.
     """
 
     gamma: float
@@ -63,13 +72,41 @@ class RosenbrockTableau:
     d: np.ndarray
     b: np.ndarray
     b_error: np.ndarray
-    H: np.ndarray
+    H: np.ndarray | None
     order: int
     embedded_order: int
+    w_order: int | None = None
+    w_embedded_order: int | None = None
 
     @property
     def num_stages(self) -> int:
         return len(self.c)
+
+    @classmethod
+    def from_alpha_gamma(cls, alpha, Gamma, b, b_hat, **orders) -> "RosenbrockTableau":
+        """Build a tableau from the classical form of a Rosenbrock/W-method (Hairer & Wanner
+        IV.7, Eq. 7.4: coefficients α_ij, γ_ij with γ_ii = γ, weights b and embedded b̂), by
+        the transformation of Eq. 7.25: `a = α Γ⁻¹`, `C = I/γ - Γ⁻¹`, `b ← b Γ⁻¹`,
+        `b_error = (b - b̂) Γ⁻¹`, `c_i = Σ_j α_ij`, `d_i = Σ_j γ_ij`.
+
+        **Arguments:** `alpha`, `Gamma` (s, s) lower triangular; `b`, `b_hat` (s,); and the
+        keyword `order`, `embedded_order`, `w_order`, `w_embedded_order`.
+        """
+        alpha, Gamma = np.asarray(alpha, np.float64), np.asarray(Gamma, np.float64)
+        b, b_hat = np.asarray(b, np.float64), np.asarray(b_hat, np.float64)
+        gamma = float(Gamma[0, 0])
+        assert np.allclose(np.diag(Gamma), gamma) and not np.triu(alpha).any()
+        inv = np.linalg.inv(Gamma)
+
+        def snap(x):  # exact zeros stay zero (no stage term for them)
+            return np.where(np.abs(x) < 1e-14, 0.0, x)
+
+        return cls(
+            gamma=gamma, a=snap(np.tril(alpha @ inv, -1)),
+            C=snap(np.tril(np.eye(len(b)) / gamma - inv, -1)), c=snap(alpha.sum(1)),
+            d=snap(Gamma.sum(1)), b=snap(b @ inv), b_error=snap((b - b_hat) @ inv), H=None,
+            **orders,
+        )  # fmt: skip
 
 
 def _stiffly_accurate_tableau(*, gamma, a_rows, C_rows, c_inner, d_inner, H, order, embedded):
@@ -177,6 +214,89 @@ _RODAS4 = _stiffly_accurate_tableau(
 )  # fmt: skip
 
 
+# --- the state as one real vector -------------------------------------------------------------
+
+
+def _ravel(tree):
+    """Ravel a PyTree of floating arrays into one real vector: `(x, unravel, is_complex)`.
+
+    All leaves are cast to their common dtype; complex leaves contribute their real parts and
+    then their imaginary parts (`x = [Re z, Im z]`), so a complex ODE becomes the equivalent real
+    one (the Jacobian is then the real 2n × 2n one: no holomorphy needed). `unravel` casts each
+    leaf back to its own dtype and shape. For a real single-dtype state this is exactly
+    `jax.flatten_util.ravel_pytree`.
+    """
+    leaves, treedef = jtu.tree_flatten(tree)
+    if not leaves:
+        raise ValueError("Rosenbrock solvers need a non-empty state.")
+    dtypes = [jnp.result_type(x) for x in leaves]
+    with jax.numpy_dtype_promotion("standard"):
+        dtype = jnp.result_type(*dtypes)
+    if not jnp.issubdtype(dtype, jnp.inexact):
+        raise ValueError(f"Rosenbrock solvers need a floating state, got dtype {dtype}.")
+    shapes = [jnp.shape(x) for x in leaves]
+    sizes = [int(np.prod(s)) for s in shapes]
+    flat = [jnp.ravel(x).astype(dtype) for x in leaves]
+    z = flat[0] if len(flat) == 1 else jnp.concatenate(flat)
+    is_complex = jnp.issubdtype(dtype, jnp.complexfloating)
+    x = jnp.concatenate([z.real, z.imag]) if is_complex else z
+    split = np.cumsum(sizes)[:-1].tolist()
+    size = int(sum(sizes))
+
+    def unravel(v):
+        zz = jax.lax.complex(v[:size], v[size:]) if is_complex else v
+        parts = jnp.split(zz, split) if split else [zz]
+        out = []
+        for p, shape, dt in zip(parts, shapes, dtypes, strict=True):
+            if is_complex and not jnp.issubdtype(dt, jnp.complexfloating):
+                p = p.real
+            out.append(p.reshape(shape).astype(dt))
+        return jtu.tree_unflatten(treedef, out)
+
+    return x, unravel, is_complex
+
+
+def _ravel_like(tree, dtype, is_complex):
+    """Ravel `tree` (a vector field's output, structured like the state) as `_ravel` does."""
+    if is_complex:
+        with jax.numpy_dtype_promotion("standard"):
+            full = jnp.result_type(dtype, jnp.complex64)
+    else:
+        full = dtype
+    flat = [jnp.ravel(x).astype(full) for x in jtu.tree_leaves(tree)]
+    z = flat[0] if len(flat) == 1 else jnp.concatenate(flat)
+    return jnp.concatenate([z.real, z.imag]).astype(dtype) if is_complex else z.astype(dtype)
+
+
+def _linsolve_dtype(dtype):
+    """LAPACK has no half precision: factorise float16/bfloat16 stage systems in float32."""
+    return jnp.dtype(jnp.float32) if jnp.finfo(dtype).bits < 32 else jnp.dtype(dtype)
+
+
+def _warn_precision(y0, solver_name):
+    """Warn, once per trace, when the state is below float64 (`init` sees no tolerances)."""
+    leaves = jtu.tree_leaves(y0)
+    if not leaves:
+        return
+    with jax.numpy_dtype_promotion("standard"):
+        dtype = jnp.result_type(*[jnp.result_type(x) for x in leaves])
+    if not jnp.issubdtype(dtype, jnp.inexact):
+        return
+    finfo = jnp.finfo(dtype)
+    if finfo.bits >= 64:
+        return
+    eps = float(finfo.eps)
+    warnings.warn(
+        f"{solver_name} with a {finfo.dtype} state (eps = {eps:.1e}): rounding in the stage "
+        f"solves and in the error estimate limits what the step-size controller can achieve; "
+        f"tolerances below about 100 eps ({100 * eps:.0e}) cannot be met (stiff problems, "
+        f"where the stage systems' condition number ~ hγ‖J‖ multiplies eps, need looser "
+        f"ones) and the step size may collapse. Use float64 (jax_enable_x64) for tight "
+        f"tolerances or strongly stiff problems.",
+        stacklevel=4,
+    )
+
+
 def _linear_rescale(t0, t, t1):
     """(t - t0) / (t1 - t0), returning 0 (with zero gradients) when t0 == t1."""
     cond = t0 == t1
@@ -184,10 +304,11 @@ def _linear_rescale(t0, t, t1):
 
 
 class RosenbrockInterpolation(diffrax.AbstractLocalInterpolation):
-    """Continuous extension of a Rodas step (Hairer–Wanner / OrdinaryDiffEq form).
+    """Continuous extension of a Rosenbrock step (Hairer–Wanner / OrdinaryDiffEq form).
 
     With θ = (t - t0)/(t1 - t0) and `k` holding the `q` stage combinations `H U`:
-    `y(θ) = (1-θ) y0 + θ (y1 + (1-θ)(k_0 + θ (k_1 + ... + θ k_{q-1})))`.
+    `y(θ) = (1-θ) y0 + θ (y1 + (1-θ)(k_0 + θ (k_1 + ... + θ k_{q-1})))` (`q = 1` for the
+    W-method `ROS34PW2`).
     """
 
     t0: Any
@@ -217,15 +338,16 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
 
     Per step: one `jax.jacfwd` of the vector field w.r.t. the (ravelled) state at fixed $t$
     and one JVP in $t$ for $\partial f/\partial t$ (so parts that depend on $t$ alone, such as
-    an interpolated reference trajectory, are differentiated once, not $n + 1$ times); one factorisation
-    (`linear_solver.init`) of $I/\gamma - hJ$ reused by all stages; and `s`
+    an interpolated reference trajectory, are differentiated once, not $n + 1$ times); one
+    factorisation (`linear_solver.init`) of $I/\gamma - hJ$ reused by all stages; and `s`
     right-hand-side evaluations (`s` = number of stages; the first one is the primal of the
     Jacobian pass). The error estimate is the difference to the embedded method. Non-finite
     stage values give `y_error = inf` (the adaptive controller rejects the step) and
     `RESULTS.singular` (reported only if the step is kept, e.g. with constant steps).
 
-    Only ODEs (`diffrax.ODETerm`, or any term whose `vf_prod` is linear in `dt`) are
-    supported; `y` may be any PyTree of floating arrays.
+    Only ODEs (`diffrax.ODETerm`, or any term whose `vf_prod` is linear in a scalar `dt`) are
+    supported; `y` may be any PyTree of real or complex floating arrays (float16 to float64).
+    Below float64 `init` warns that tight tolerances are out of reach.
 
     **Arguments:**
 
@@ -249,67 +371,86 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
         return self.tableau.embedded_order + 1
 
     def init(self, terms, t0, t1, y0, args):
-        del terms, t0, t1, y0, args
+        del terms, t0, t1, args
+        _warn_precision(y0, type(self).__name__)
         return None
 
     def func(self, terms, t0, y0, args):
         return terms.vf(t0, y0, args)
 
+    def _solver_for(self, w, x0):
+        """Factorise `w` once (in `_linsolve_dtype`) and return `solve(r)` in x0's dtype."""
+        dtype = x0.dtype
+        lin_dtype = _linsolve_dtype(dtype)
+        if lin_dtype != dtype:
+            w, x0 = w.astype(lin_dtype), x0.astype(lin_dtype)
+        # The operator's vector structure is the state's own (inside a `shard_map`ped sweep it
+        # carries the mesh's sharding, which `MatrixLinearOperator` lacks, and `lx.linear_solve`
+        # would reject); `init` factorises once per step, `compute` solves each stage, and JAX
+        # differentiates both directly.
+        operator = lx.PyTreeLinearOperator(w, jax.eval_shape(lambda: x0))
+        lin_state = self.linear_solver.init(operator, options={})
+
+        def solve(r):
+            return self.linear_solver.compute(lin_state, r.astype(lin_dtype), {})[0].astype(dtype)
+
+        return solve
+
+    def _stages(self, tab, solve, g, t0, h_t, h, x0, g0, g_t):
+        """The `s` stage solves of the W-transformed scheme, multiplied through by h:
+        `(I/γ - h J) U_i = g(t0 + c_i h, x0 + Σ_j a_ij U_j) + h d_i g_t + Σ_j C_ij U_j` with
+        `g = h f`, `g_t = h ∂f/∂t`; returns `(K (s, n), y1, y1 - ŷ1)`."""
+        ks = []
+        for i in range(tab.num_stages):
+            if i == 0:
+                gi = g0
+            else:
+                ui = x0
+                for j in range(i):
+                    if tab.a[i, j] != 0:
+                        ui = ui + float(tab.a[i, j]) * ks[j]
+                gi = g(t0 + float(tab.c[i]) * h_t, ui)
+            rhs = gi
+            if tab.d[i] != 0:
+                rhs = rhs + (float(tab.d[i]) * h) * g_t
+            for j in range(i):
+                if tab.C[i, j] != 0:
+                    rhs = rhs + float(tab.C[i, j]) * ks[j]
+            ks.append(solve(rhs))
+        K = jnp.stack(ks)  # (s, n)
+        dtype = x0.dtype
+        y1 = x0 + jnp.asarray(tab.b, dtype) @ K
+        err = jnp.asarray(tab.b_error, dtype) @ K
+        return K, y1, err
+
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
         del solver_state, made_jump
         tab = self.tableau
-        s = tab.num_stages
         control = terms.contr(t0, t1)
-        y0_flat, unravel = jfu.ravel_pytree(y0)
-        dtype = y0_flat.dtype
-        n = y0_flat.shape[0]
-        t0 = jnp.asarray(t0, dtype=dtype)
-        h = jnp.asarray(t1, dtype=dtype) - t0
+        x0, unravel, is_complex = _ravel(y0)
+        dtype = x0.dtype
+        n = x0.shape[0]
+        with jax.numpy_dtype_promotion("standard"):
+            tdtype = jnp.result_type(t0, t1)
+        t0 = jnp.asarray(t0, dtype=tdtype)
+        h_t = jnp.asarray(t1, dtype=tdtype) - t0
+        h = h_t.astype(dtype)
 
         # g(t, y) = f(t, y) * h (via vf_prod, so that wrapped/reversed terms work). The
         # W-transformed scheme multiplied through by h reads
         #   (I/γ - ∂g/∂y) U_i = g(t_i, u_i) + h d_i ∂g/∂t + Σ_j C_ij U_j.
         def g(t, y_flat):
             out = terms.vf_prod(t, unravel(y_flat), args, control)
-            return jfu.ravel_pytree(out)[0].astype(dtype)
+            return _ravel_like(out, dtype, is_complex)
 
         # ∂g/∂t by one JVP and ∂g/∂y by jacfwd at fixed t: terms that depend on t only (the
         # interpolated nominal state of a sweep's error dynamics) then get one tangent, not
         # n + 1; XLA merges the two primal evaluations.
-        g0, g_t = jax.jvp(lambda t: g(t, y0_flat), (t0,), (jnp.ones_like(t0),))
-        g_y = jax.jacfwd(lambda y: g(t0, y))(y0_flat)
+        g0, g_t = jax.jvp(lambda t: g(t, x0), (t0,), (jnp.ones_like(t0),))
+        g_y = jax.jacfwd(lambda y: g(t0, y))(x0)
         w = jnp.eye(n, dtype=dtype) / tab.gamma - g_y
-        # The operator's vector structure is the state's own (inside a `shard_map`ped sweep it
-        # carries the mesh's sharding, which `MatrixLinearOperator` lacks, and `lx.linear_solve`
-        # would reject); `init` factorises once per step, `compute` solves each stage, and JAX
-        # differentiates both directly.
-        operator = lx.PyTreeLinearOperator(w, jax.eval_shape(lambda: y0_flat))
-        lin_state = self.linear_solver.init(operator, options={})
-
-        def solve(r):
-            return self.linear_solver.compute(lin_state, r, {})[0]
-
-        ks = []
-        for i in range(s):
-            if i == 0:
-                gi = g0
-            else:
-                ui = y0_flat
-                for j in range(i):
-                    if tab.a[i, j] != 0:
-                        ui = ui + tab.a[i, j] * ks[j]
-                gi = g(t0 + tab.c[i] * h, ui)
-            rhs = gi
-            if tab.d[i] != 0:
-                rhs = rhs + (tab.d[i] * h) * g_t
-            for j in range(i):
-                if tab.C[i, j] != 0:
-                    rhs = rhs + tab.C[i, j] * ks[j]
-            ks.append(solve(rhs))
-        K = jnp.stack(ks)  # (s, n)
-
-        y1_flat = y0_flat + jnp.asarray(tab.b, dtype) @ K
-        err_flat = jnp.asarray(tab.b_error, dtype) @ K
+        solve = self._solver_for(w, x0)
+        K, y1_flat, err_flat = self._stages(tab, solve, g, t0, h_t, h, x0, g0, g_t)
         k_dense = jnp.asarray(tab.H, dtype) @ K  # (q, n)
 
         finite = jnp.all(jnp.isfinite(K))
@@ -320,6 +461,19 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
         y_error = unravel(err_flat)
         dense_info = dict(y0=y0, y1=y1, k=jax.vmap(unravel)(k_dense))
         return y1, y_error, dense_info, None, result
+
+    def work_stats(self, sol: diffrax.Solution) -> dict[str, Any]:
+        """The counters of `rosenbrock_stats` for a solve made with this solver."""
+        stats = sol.stats
+        steps = stats["num_steps"]
+        return dict(
+            steps=steps,
+            steps_accepted=stats["num_accepted_steps"],
+            steps_rejected=stats["num_rejected_steps"],
+            rhs_evaluations=self.tableau.num_stages * steps,
+            jacobian_evaluations=steps,
+            lu_factorisations=steps,
+        )
 
 
 class Rodas5P(AbstractRosenbrock):
@@ -332,7 +486,8 @@ class Rodas5P(AbstractRosenbrock):
     matrix from OrdinaryDiffEq.jl, `lib/OrdinaryDiffEqRosenbrock/src/rosenbrock_tableaus.jl`
     (`Rodas5PTableau`).
 
-    Cost per step: 8 RHS evaluations, one Jacobian (`jax.jacfwd`, plus ∂f/∂t by one JVP), one LU factorisation, 8 triangular solves.
+    Cost per step: 8 RHS evaluations, one Jacobian (`jax.jacfwd`, plus ∂f/∂t by one JVP), one
+    LU factorisation, 8 triangular solves.
     """
 
     tableau: ClassVar[RosenbrockTableau] = _RODAS5P
@@ -355,22 +510,16 @@ class Rodas4(AbstractRosenbrock):
 def rosenbrock_stats(solver: AbstractRosenbrock, sol: diffrax.Solution) -> dict[str, Any]:
     """Work counters of a `diffeqsolve` made with a Rosenbrock solver.
 
-    Every attempted step (accepted or rejected) costs exactly `s` RHS evaluations
-    (`s = solver.tableau.num_stages`: 8 for Rodas5P, 6 for Rodas4), one Jacobian (a
-    `jax.jacfwd` with `n` tangents and a JVP in t for ∂f/∂t) and one LU
-    factorisation, so all counts follow from `sol.stats`. Not counted: the two `solver.func`
-    calls diffrax makes to pick the initial step when `dt0=None`.
+    For `Rodas5P`/`Rodas4`, every attempted step (accepted or rejected) costs exactly `s` RHS
+    evaluations (`s = solver.tableau.num_stages`: 8 for Rodas5P, 6 for Rodas4), one Jacobian
+    (a `jax.jacfwd` with `n` tangents and a JVP in t for ∂f/∂t) and one LU factorisation, so
+    all counts follow from `sol.stats`. A W-method (`ROS34PW2`) reuses Jacobians: its
+    Jacobian count is read from the solver state, so solve with
+    `diffrax.SaveAt(..., solver_state=True)` (see `AbstractWMethod.work_stats`). Not
+    counted: the two `solver.func` calls diffrax makes to pick the initial step when
+    `dt0=None`.
 
     Returns a dict with `steps`, `steps_accepted`, `steps_rejected`, `rhs_evaluations`,
     `jacobian_evaluations`, `lu_factorisations` (JAX/NumPy integers, batched under `vmap`).
     """
-    stats = sol.stats
-    steps = stats["num_steps"]
-    return dict(
-        steps=steps,
-        steps_accepted=stats["num_accepted_steps"],
-        steps_rejected=stats["num_rejected_steps"],
-        rhs_evaluations=solver.tableau.num_stages * steps,
-        jacobian_evaluations=steps,
-        lu_factorisations=steps,
-    )
+    return solver.work_stats(sol)
