@@ -168,7 +168,8 @@ def tune(
         return opt.update(grad, state, zt, value=val, grad=grad, value_fn=value_fn)
 
     zt = {k: zfull[k] for k in names}
-    state = opt.init(zt)
+    with jax.numpy_dtype_promotion("standard"):
+        state = opt.init(zt)
     history: list[dict] = []
     best = None
     stall = 0
@@ -213,11 +214,14 @@ def tune(
             break
         if it == steps:
             break
-        if is_lbfgs:
-            updates, state = lbfgs_update(grad, state, zt, val)
-        else:
-            updates, state = opt.update(grad, state, zt)
-        zt = optax.apply_updates(zt, updates)
+        # optax mixes its int32 step count with floats (Adam's bias correction): give it JAX's
+        # standard promotion even where the caller runs strict
+        with jax.numpy_dtype_promotion("standard"):
+            if is_lbfgs:
+                updates, state = lbfgs_update(grad, state, zt, val)
+            else:
+                updates, state = opt.update(grad, state, zt)
+            zt = optax.apply_updates(zt, updates)
     return TuningResult(
         gains=best["gains"], initial_gains=history[0]["gains"], objective=best["objective"],
         initial_objective=history[0]["objective"], terms=best["terms"],
