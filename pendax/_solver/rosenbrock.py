@@ -217,6 +217,18 @@ _RODAS4 = _stiffly_accurate_tableau(
 # --- the state as one real vector -------------------------------------------------------------
 
 
+def _step_setup(terms, t0, t1, y0):
+    """What every Rosenbrock/W step starts from: the control, the ravelled state (its
+    unravel and whether it was complex), and t0, t1 and h = t1 - t0 in the times' dtype."""
+    control = terms.contr(t0, t1)
+    x0, unravel, is_complex = _ravel(y0)
+    with jax.numpy_dtype_promotion("standard"):
+        tdtype = jnp.result_type(t0, t1)
+    t0 = jnp.asarray(t0, dtype=tdtype)
+    t1 = jnp.asarray(t1, dtype=tdtype)
+    return control, x0, unravel, is_complex, t0, t1, t1 - t0
+
+
 def _ravel(tree):
     """Ravel a PyTree of floating arrays into one real vector: `(x, unravel, is_complex)`.
 
@@ -426,14 +438,9 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
         del solver_state, made_jump
         tab = self.tableau
-        control = terms.contr(t0, t1)
-        x0, unravel, is_complex = _ravel(y0)
+        control, x0, unravel, is_complex, t0, t1, h_t = _step_setup(terms, t0, t1, y0)
         dtype = x0.dtype
         n = x0.shape[0]
-        with jax.numpy_dtype_promotion("standard"):
-            tdtype = jnp.result_type(t0, t1)
-        t0 = jnp.asarray(t0, dtype=tdtype)
-        h_t = jnp.asarray(t1, dtype=tdtype) - t0
         h = h_t.astype(dtype)
 
         # g(t, y) = f(t, y) * h (via vf_prod, so that wrapped/reversed terms work). The

@@ -36,6 +36,7 @@ from .rosenbrock import (
     RosenbrockTableau,
     _ravel,
     _ravel_like,
+    _step_setup,
     _warn_precision,
 )
 
@@ -146,15 +147,9 @@ class AbstractWMethod(AbstractRosenbrock):
     def step(self, terms, t0, t1, y0, args, solver_state: WState, made_jump):
         tab = self.tableau
         state = solver_state
-        control = terms.contr(t0, t1)
-        x0, unravel, is_complex = _ravel(y0)
+        control, x0, unravel, is_complex, t0, t1, h_t = _step_setup(terms, t0, t1, y0)
         dtype = x0.dtype
         n = x0.shape[0]
-        with jax.numpy_dtype_promotion("standard"):
-            tdtype = jnp.result_type(t0, t1)
-        t0 = jnp.asarray(t0, dtype=tdtype)
-        t1 = jnp.asarray(t1, dtype=tdtype)
-        h_t = t1 - t0
         h = h_t.astype(dtype)
         hc = jnp.asarray(control).astype(dtype)  # g = hc * f (hc = h unless time is reversed)
         f = self._unit_vf(terms, args, unravel, dtype, is_complex, control)
