@@ -43,13 +43,13 @@ METHODS = ("auto", "dense", "chain")
 
 # Smallest n at which `method="auto"` takes the O(n) route (`pendax._chain`) in
 # `forward_dynamics` and the Eq. (36) controller; the dense Eqs. (4)-(8) below it. Measured
-# (2-core CPU, best of 200 calls): the O(n) forward dynamics is faster from n = 2 batched
-# (n = 10: 1.1 vs 5.0 us/state, batch 256) and n = 5 single; the closed-loop RHS Jacobian
-# (what a Rodas5P step is bound by), chain vs dense: 63 vs 93 us at n = 6, 67 vs 82 at 10,
-# 91 vs 95 at 16, 188 vs 722 at 24, 215 vs 1381 at 32. That gain below n ~ 16 is within the
-# noise, so n <= 11 (the paper's n = 10 cases) stays on the dense reference and keeps its
-# results bit for bit. Read at trace time: changing it does not re-trace compiled functions.
-CHAIN_MIN_N = 12
+# on jaxlib 0.12.0.1 (2-core CPU, `benchmarks/bench_scaling.py` and `bench_kernel.py`): the
+# O(n) route is faster at every n from 1 on, single and batched; the closed-loop RHS Jacobian
+# (what a Rodas5P step is bound by) at n = 10 costs 11 us against 69 us dense, and the paper's
+# nominal case (i) runs in 55 ms against 130 ms. The dense route stays the readable
+# reference (`method="dense"`). Read at trace time: changing it does not re-trace compiled
+# functions.
+CHAIN_MIN_N = 1
 
 
 def use_chain(n: int, method: str = "auto") -> bool:
@@ -207,7 +207,7 @@ def forward_dynamics(
     `tau` is the generalised control torque ($Q^C$, or $Q^C + Q^u$), zero if omitted.
     `method="dense"`: $M$ and $Q$ of Eqs. (4)-(8) and Cholesky, $O(n^3)$; `"chain"`: the
     O(n) route of `pendax._chain` (same values to rounding); `"auto"` (default): the chain
-    from `CHAIN_MIN_N` bodies on, dense below.
+    from `CHAIN_MIN_N` (= 1: measured faster at every n) bodies on.
     """
     theta = jnp.asarray(theta, dtype=jnp.float64)
     if use_chain(theta.shape[-1], method):

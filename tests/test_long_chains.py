@@ -49,7 +49,7 @@ def _in_layer_delta(p, V, theta, thetadot):
 
 def test_forward_dynamics_route_by_n(rng):
     m = _dynamics.CHAIN_MIN_N
-    for n in (3, m - 1, m, 40):
+    for n in sorted({1, 3, m, 40} | ({m - 1} if m > 1 else set())):
         p, theta, thetadot, _ = _setup(rng, n)
         tau = jnp.asarray(rng.normal(size=n))
         auto = px.forward_dynamics(p, theta, thetadot, tau)

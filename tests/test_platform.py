@@ -79,9 +79,12 @@ def _lapack_calls(fn, *args) -> set[str]:
 
 def test_batched_paths_use_lapack():
     """The vmapped closed loop and Rosenbrock step factorise with LAPACK (no plain-XLA loops):
-    Cholesky for M, LU for the stage matrix, eigh for Eq. (53)."""
+    Cholesky for M (the dense route; the O(n) route has no factorisation), LU for the stage
+    matrix, eigh for Eq. (53)."""
     case = px.paper_case("i", n=3)
-    loop = px.CoupledLoop(case.p, case.p_actual, case.controller, case.smc)
+    C = case.controller
+    dense = px.LyapunovController(C.V, C.N, C.delta, C.guard, method="dense")
+    loop = px.CoupledLoop(case.p, case.p_actual, dense, case.smc)
     rng = np.random.default_rng(0)
     ys = tuple(jnp.asarray(rng.uniform(-1, 1, (8, 3))) for _ in range(4))
     obs = jax.vmap(lambda *y: loop.observe(0.0, y, None)["beta_required"])
