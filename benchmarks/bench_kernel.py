@@ -20,7 +20,8 @@ TRIG_FLOPS = 20  # flop-equivalents charged per sin/cos (a common convention; st
 
 
 def forward_dynamics_flops(n: int) -> dict:
-    """Operation count of pendax.forward_dynamics as implemented (full n×n pair terms, not
+    """Operation count of the dense `pendax.forward_dynamics(..., method="dense")` as
+    implemented (the readable reference of Eqs. 4–8; full n×n pair terms, not
     exploiting symmetry; the angle differences by the addition theorems, `_pair_terms`):
 
     - shared by M and S: cos θ, sin θ, cos ψ, sin ψ (4n trig); cos θ_ij = c_i c_j + s_i s_j and
@@ -250,10 +251,15 @@ def run(quick: bool) -> list[dict]:
     jax.block_until_ready(fd_v(p, th, thd))
     t_fdv, _ = per_call(lambda: fd_v(p, th, thd), jax.block_until_ready, mt)
     sps = 1024 / t_fdv
+    fd_d = jax.jit(
+        jax.vmap(lambda p, a, b: px.forward_dynamics(p, a, b, method="dense"), in_axes=(None, 0, 0))
+    )
+    jax.block_until_ready(fd_d(p, th, thd))
+    t_fdd, _ = per_call(lambda: fd_d(p, th, thd), jax.block_until_ready, mt)
     fl = forward_dynamics_flops(n)
     N = 1024 if quick else 2048
     peak = _peak_gflops(N, 3 if quick else 5)
-    achieved = fl["flop_equiv"] * sps / 1e9
+    achieved = fl["flop_equiv"] * (1024 / t_fdd) / 1e9
     recs.append(
         record(
             B,
@@ -261,13 +267,14 @@ def run(quick: bool) -> list[dict]:
             sps,
             "states/s",
             quick=quick,
-            details=f"{t_fdv / 1024 * 1e6:.2f} µs/state",
+            details=f"{t_fdv / 1024 * 1e6:.2f} µs/state (default route; dense route "
+            f"{t_fdd / 1024 * 1e6:.2f} µs/state)",
         )
     )
     recs.append(
         record(
             B,
-            "forward_dynamics fraction of float64 matmul peak",
+            "forward_dynamics (dense route) fraction of float64 matmul peak",
             achieved,
             "GFLOP/s",
             baseline=f"jnp.matmul {N}×{N} float64 (best of reps)",

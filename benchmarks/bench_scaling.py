@@ -1,7 +1,8 @@
 """Scaling in n (case (i) L-body chains, n = 10, 30, 100, 300, 1000): forward dynamics per
 state (single and vmapped over 256) by both routes (`method="chain"`, O(n), and `"dense"`,
 Eqs. 4-8 + Cholesky, up to `DENSE_MAX`), MuJoCo's `mj_forward` on the same chains (the MJCF
-of `baselines/mujoco_model.py`, as in `bench_kernel.py`), the closed-loop RHS Jacobian
+of `baselines/mujoco_model.py`, as in `bench_kernel.py`; through `mujoco.MjSpec` beyond its
+XML depth limit), the closed-loop RHS Jacobian
 (jacfwd, 2n tangents) by both routes, the LU of the 2n x 2n Rosenbrock matrix, and the 25 s
 case (i) swing-up (Rodas5P): wall time, steps, cost per step, max |V/(V0 e^-t) - 1|.
 Growth exponents are log-log slopes. Quick mode: n = 10, 30, 0.5 s swing-ups."""
@@ -21,7 +22,7 @@ NS = (10, 30, 100, 300, 1000)
 NS_QUICK = (10, 30)
 DENSE_MAX = 300  # the dense forward dynamics beyond this is minutes of benchmark for nothing
 DENSE_JAC_MAX = 100  # its RHS Jacobian: 0.16 s a call at n = 100 (~4 s at 300)
-SWING_MAX = 300  # 25 s swing-ups up to here; n = 1000 runs SWING_SHORT s (its step cost)
+SWING_MAX = 1000  # 25 s swing-ups up to here (n = 1000: minutes); beyond, SWING_SHORT s
 SWING_SHORT = 0.5
 
 
@@ -45,6 +46,7 @@ def run(quick: bool) -> list[dict]:
         from .baselines import numpy_model as nm
     except Exception:  # noqa: BLE001
         mm = None
+    spec_err = mm.spec_agreement() if mm is not None else None
     for n in ns:
         case = px.paper_case("i", n=n)
         rng = np.random.default_rng(n)
@@ -87,7 +89,9 @@ def run(quick: bool) -> list[dict]:
                     goal="≥ 1 (as fast as MuJoCo)" if n == 100 else None,
                     goal_met=(t_mj / t_px >= 1) if n == 100 and agrees else None,
                     details=f"batch 256, undamped, pendax method='auto'; max |Δθ̈| = {err:.1e} "
-                            f"(agreement bound {tol:.0e})")  # fmt: skip
+                            f"(agreement bound {tol:.0e}); MuJoCo model "
+                            + ("from the MJCF" if n <= mm.MJCF_MAX_BODIES else "through MjSpec "
+                               f"(MJCF too deep; MJCF = MjSpec to {spec_err:.0e} at n = 10)"))  # fmt: skip
             except Exception as exc:  # noqa: BLE001
                 rec(f"n = {n}: MuJoCo comparison", None, "µs", success=False,
                     details=f"not available ({type(exc).__name__}: {exc})")  # fmt: skip

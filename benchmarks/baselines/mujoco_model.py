@@ -70,11 +70,52 @@ def mjcf(
     return "\n".join(lines)
 
 
-def build(p: nm.Pendulum | None = None):
+def spec(p: nm.Pendulum | None = None, in_plane_fraction: float = 0.6, timestep: float = 1.0):
+    """The model of `mjcf` built through `mujoco.MjSpec` (same bodies, joints, inertials and
+    options). MuJoCo's XML parser refuses element nesting deeper than ~1,000 levels, so a
+    chain of 1,000 bodies has no MJCF; the compiled models are identical for the chains both
+    can express (qacc equal bit for bit at n = 10, `main`)."""
     import mujoco
 
-    model = mujoco.MjModel.from_xml_string(mjcf(p))
+    p = nm.paper_pendulum() if p is None else p
+    s = mujoco.MjSpec()
+    s.modelname = "udwadia_koganti_pendulum"
+    s.option.gravity = [0.0, -float(p.g), 0.0]
+    s.option.timestep = timestep
+    s.option.integrator = mujoco.mjtIntegrator.mjINT_EULER
+    s.option.disableflags = int(
+        mujoco.mjtDisableBit.mjDSBL_CONTACT | mujoco.mjtDisableBit.mjDSBL_CONSTRAINT
+    )
+    s.option.enableflags = int(mujoco.mjtEnableBit.mjENBL_ENERGY)
+    parent = s.worldbody
+    for i in range(p.n):
+        pos = [0.0, 0.0 if i == 0 else -float(p.l[i - 1]), 0.0]
+        body = parent.add_body(name=f"body{i + 1}", pos=pos)
+        body.add_joint(name=f"hinge{i + 1}", type=mujoco.mjtJoint.mjJNT_HINGE, axis=[0, 0, 1])
+        body.explicitinertial = True
+        body.mass = float(p.m[i])
+        cm = p.b[i] * p.l[i]
+        body.ipos = [float(cm * np.sin(p.psi[i])), float(-cm * np.cos(p.psi[i])), 0.0]
+        j_in = in_plane_fraction * float(p.J[i])
+        body.inertia = [j_in, j_in, float(p.J[i])]
+        parent = body
+    return s
+
+
+def build(p: nm.Pendulum | None = None):
+    """Compiled model and data: from the MJCF text, or through `spec` for chains too deep
+    for MuJoCo's XML parser (more than `MJCF_MAX_BODIES` bodies)."""
+    import mujoco
+
+    p = nm.paper_pendulum() if p is None else p
+    if p.n <= MJCF_MAX_BODIES:
+        model = mujoco.MjModel.from_xml_string(mjcf(p))
+    else:
+        model = spec(p).compile()
     return model, mujoco.MjData(model)
+
+
+MJCF_MAX_BODIES = 300  # measured: 1,000 nested bodies exceed the XML parser's depth limit
 
 
 def to_joint(states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -205,7 +246,27 @@ def numpy_throughput(batches=(1, 64, 1024), min_time=0.5) -> dict:
     return out
 
 
+def spec_agreement(n: int = 10, B: int = 100, seed: int = 0) -> float:
+    """max |qacc_MJCF - qacc_MjSpec| over B random states of the undamped n-body chain."""
+    import mujoco
+
+    p = nm.paper_pendulum(n=n, c_hat=0.0, d_hat=0.0)
+    models = (mujoco.MjModel.from_xml_string(mjcf(p)), spec(p).compile())
+    datas = [mujoco.MjData(m) for m in models]
+    q, qd = to_joint(random_states(np.random.default_rng(seed), B, n))
+    err = 0.0
+    for k in range(B):
+        acc = []
+        for m, d in zip(models, datas):
+            d.qpos[:], d.qvel[:] = q[k], qd[k]
+            mujoco.mj_forward(m, d)
+            acc.append(d.qacc.copy())
+        err = max(err, float(np.abs(acc[0] - acc[1]).max()))
+    return err
+
+
 def main():
+    print(f"MJCF vs MjSpec model, n = 10: max|Δqacc| = {spec_agreement():.1e}")
     mp = MujocoPendulum()
     for method in ("forward", "rollout"):
         a = agreement(method=method, mp=mp)
