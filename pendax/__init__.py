@@ -87,7 +87,9 @@ from ._solver import AbstractWMethod as AbstractWMethod
 from ._solver import Rodas4 as Rodas4
 from ._solver import Rodas5P as Rodas5P
 from ._solver import rosenbrock_stats as rosenbrock_stats
+from ._sweeps import SweepChunk as SweepChunk
 from ._sweeps import SweepResult as SweepResult
+from ._sweeps import SweepStats as SweepStats
 from ._sweeps import solve_nominal_dense as solve_nominal_dense
 from ._sweeps import sweep as sweep
 from ._sweeps import sweep_pendulums as sweep_pendulums

@@ -9,6 +9,7 @@ one line `pendax: error: ...` and exit status 2.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -19,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from ._control import GUARDS
-from ._outputs import prepare_folder, run_metadata, write_atomic, write_json
+from ._outputs import prepare_folder, run_metadata, stream_records, write_atomic, write_json
 
 NOMINAL_UNITS = {
     "t": "s", "theta": "rad", "thetadot": "rad/s", "Qc": "N m", "V": "V of Eq. (35) (J-like)",
@@ -307,17 +308,21 @@ def _sweep(args) -> int:
         eta = (total - done) * elapsed / done
         log(f"sweep: chunk {done}/{total}, {rate:.2f} samples/s, ETA {eta:.0f} s")
 
-    res = px.sweep(
-        case.p, case.controller, case.smc, case.theta0, model, args.samples, args.seed,
-        t1=args.t1, chunk_size=args.chunk, callback=on_chunk,
-    )  # fmt: skip
+    # per-sample records go to disk chunk by chunk (process 0), the summary and the figures
+    # come from the running reductions: memory is bounded by the chunk
+    records = (stream_records(out / "samples.npy", args.samples, out) if lead
+               else contextlib.nullcontext(lambda rows: None))  # fmt: skip
+    with records as append:
+        res = px.sweep(
+            case.p, case.controller, case.smc, case.theta0, model, args.samples, args.seed,
+            t1=args.t1, chunk_size=args.chunk, callback=on_chunk,
+            sink=lambda chunk: append(chunk.records()),
+        )  # fmt: skip
     if not lead:
         return 0
     summary = {"case": args.case, "seed": args.seed, "t1": args.t1,
                "density_halfwidth": args.halfwidth, "chunk": args.chunk, **res.summary(),
                "meta": run_metadata(SWEEP_UNITS, args.command_line)}  # fmt: skip
-    arrays = {**{f"param_{k}": v for k, v in res.params.items()}, **res.stats}
-    write_atomic(out / "sweep.npz", lambda tmp: np.savez(tmp, **arrays), out)
     write_json(out / "summary.json", summary, out)
     if not args.no_figures:
         from . import plots as pl
@@ -326,7 +331,7 @@ def _sweep(args) -> int:
         write_atomic(out / "histograms.png",
                      lambda tmp: pl.plot_sweep(res, f"Case ({args.case})", tmp), out)  # fmt: skip
         w = summary["worst_sample"]["index"]
-        pa = case.p.with_densities(res.params["density"][w], px.PAPER_DENSITY)
+        pa = case.p.with_densities(np.asarray(summary["worst_sample"]["density"]), px.PAPER_DENSITY)
         u = px.simulate_uncertain(case.p, pa, case.controller, case.smc, case.theta0, t1=args.t1)
         write_atomic(out / "worst_sample_tracking.png", lambda tmp: pl.plot_tracking(
             u.t, u.e, u.edot, res.bound_e, res.bound_edot,
@@ -465,8 +470,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="show diffrax's progress meter in an extra, untimed solve")  # fmt: skip
     r.set_defaults(func=_reproduce)
     w = sub.add_parser(
-        "sweep", help="Monte-Carlo sweep over uncertain densities (Sect. 4.2 at scale)"
-    )
+        "sweep", help="Monte-Carlo sweep over uncertain densities (Sect. 4.2 at scale)",
+        description="Monte-Carlo sweep over uncertain densities (Sect. 4.2 at scale). Writes to "
+        "--out: samples.npy, one record per sample (fields param_density, success, max_abs_e, "
+        "max_abs_edot, within_bounds, max_norm_s, beta_required, peak_abs_Qu, final_error, "
+        "steps; load with numpy.load(path, mmap_mode='r')), streamed to disk chunk by chunk so "
+        "memory is bounded by the chunk whatever --samples; summary.json; histograms.png and "
+        "worst_sample_tracking.png.",
+    )  # fmt: skip
     w.add_argument("--samples", type=_count, default=1000, help="number of actual pendulums")
     w.add_argument("--seed", type=_seed, default=0, help="sample i is drawn from fold_in(seed, i)")
     w.add_argument("--case", choices=["i", "ii", "iii"], default="i", help="the paper's case")

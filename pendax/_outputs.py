@@ -3,20 +3,27 @@
 A folder is checked *before* any compute (it must be a creatable, writable folder, and empty
 unless `force`); with `force` only what pendax wrote there before (listed in its manifest) is
 removed. Every file is written under a temporary name in the same folder and renamed into
-place, so a crash leaves no half-written file; each write is recorded in the manifest.
+place, so a crash leaves no half-written file; each write is recorded in the manifest. A file
+written over a whole run (`stream_records`) has its temporary name in the manifest meanwhile, so
+`--force` also clears what a killed run left.
 """
 
 from __future__ import annotations
 
+import contextlib
 import datetime
 import json
 import os
 import subprocess
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
-__all__ = ["MANIFEST", "prepare_folder", "write_atomic", "write_json", "run_metadata"]
+import numpy as np
+
+__all__ = [
+    "MANIFEST", "prepare_folder", "write_atomic", "write_json", "stream_records", "run_metadata",
+]  # fmt: skip
 
 MANIFEST = ".pendax-files.json"
 """The file, in a results folder, listing (relative paths) what pendax wrote there."""
@@ -90,6 +97,56 @@ def write_atomic(path: str | os.PathLike, writer: Callable[[Path], object], root
         tmp.unlink(missing_ok=True)
     _record(Path(root) if root is not None else path.parent, path)
     return path
+
+
+def _unrecord(root: Path, path: Path) -> None:
+    names = _manifest(root)
+    rel = str(path.relative_to(root))
+    if rel in names:
+        names.remove(rel)
+        tmp = root / f".{MANIFEST}.tmp{os.getpid()}"
+        tmp.write_text(json.dumps(names, indent=0))
+        os.replace(tmp, root / MANIFEST)
+
+
+@contextlib.contextmanager
+def stream_records(
+    path: str | os.PathLike, length: int, root=None
+) -> Iterator[Callable[[np.ndarray], None]]:
+    """Write the `.npy` file `path` of `length` records as they come, without holding them:
+    yields `append(rows)` (arrays of one dtype, in order; the first fixes the dtype), which
+    appends to a temporary name listed in `root`'s manifest meanwhile (default: the file's
+    folder). When the block ends with all `length` rows written the file is renamed into place
+    and recorded; if it raises, or fewer rows came, the temporary file is removed."""
+    path = Path(path)
+    root = Path(root) if root is not None else path.parent
+    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}{path.suffix}")
+    _record(root, tmp)
+    done, dtype = 0, None
+    try:
+        with open(tmp, "wb") as fh:
+
+            def append(rows: np.ndarray) -> None:
+                nonlocal done, dtype
+                if dtype is None:
+                    dtype = rows.dtype
+                    header = {"descr": np.lib.format.dtype_to_descr(dtype),
+                              "fortran_order": False, "shape": (length, *rows.shape[1:])}  # fmt: skip
+                    np.lib.format.write_array_header_1_0(fh, header)
+                if rows.dtype != dtype or done + len(rows) > length:
+                    raise ValueError(f"{path.name}: rows of {rows.dtype} after {done} rows of "
+                                     f"{dtype}, of {length} in all.")  # fmt: skip
+                fh.write(np.ascontiguousarray(rows).tobytes())
+                done += len(rows)
+
+            yield append
+        if done != length:
+            raise RuntimeError(f"{path.name}: {done} of {length} rows written.")
+        os.replace(tmp, path)
+        _record(root, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+        _unrecord(root, tmp)
 
 
 def write_json(path: str | os.PathLike, obj, root=None) -> Path:

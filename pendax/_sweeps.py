@@ -12,9 +12,14 @@ is fixed, so the error formulation's failure in a *coupled* solve does not arise
 numbers agree with the coupled `simulate_uncertain` (max |e_a| 1.50303e-10 vs 1.50306e-10 on
 one sample) and are taken at every accepted step of the error solve (`TrackingErrorLoop.observe`).
 
-**Scale-out** (`pendax._distributed`): samples run in fixed-size chunks (bounded memory for
-any count), each chunk split over the local devices, every device running the same compiled
-`vmap` program, and across processes with `jax.distributed`.
+**Scale-out** (`pendax._distributed`): samples run in fixed-size chunks, each chunk split over
+the local devices, every device running the same compiled `vmap` program, and across processes
+with `jax.distributed`.
+
+**Streaming.** Each finished chunk goes to a `sink` as a `SweepChunk` and the engine keeps
+nothing of it, so memory is bounded by the chunk whatever the sample count; `SweepStats` holds
+the running reductions the summary and the histograms need. Without a sink the chunks are
+collected into a `SweepResult` (per-sample arrays in memory).
 """
 
 from __future__ import annotations
@@ -38,7 +43,18 @@ from ._pendulum import Pendulum
 from ._simulate import _check_controller, _check_tolerances, _state_vector
 from ._uncertainty import UncertaintyModel
 
-__all__ = ["SweepResult", "solve_nominal_dense", "sweep", "sweep_pendulums"]
+__all__ = [
+    "LogHistogram", "SweepChunk", "SweepResult", "SweepStats", "solve_nominal_dense", "sweep",
+    "sweep_pendulums",
+]  # fmt: skip
+
+FAILED_KEPT = 50
+"""How many failed samples (the first) a summary lists with their parameters."""
+QUANTILES = (0.5, 0.9, 0.99, 1.0)
+HISTOGRAMS = ("max_abs_e", "max_abs_edot", "beta_required")
+"""The stats a `SweepStats` histograms (over the successful samples)."""
+MAXIMA = ("max_norm_s", "beta_required", "peak_abs_Qu")
+"""The stats whose maximum over the successful samples a summary reports."""
 
 
 def solve_nominal_dense(
@@ -93,6 +109,189 @@ class _TrackOne:
         return out
 
 
+class LogHistogram:
+    """Counts of values on a fixed log grid, `PER_DECADE` bins per decade over [1e-300, 1e300]
+    (values beyond clamp to the end bins, NaN counts as +inf), with the exact min and max:
+    accumulated chunk by chunk (`add`), the same whatever the chunking."""
+
+    PER_DECADE = 100
+    LOW, HIGH = -300, 300
+
+    def __init__(self):
+        self.counts = np.zeros((self.HIGH - self.LOW) * self.PER_DECADE, np.int64)
+        self.min, self.max = math.inf, -math.inf
+
+    def _bin(self, x):
+        e = np.log10(np.clip(x, 10.0**self.LOW, 10.0**self.HIGH))
+        return np.minimum(((e - self.LOW) * self.PER_DECADE).astype(np.int64), len(self.counts) - 1)
+
+    def edge(self, k):
+        """The lower edge of grid bin `k`."""
+        return 10.0 ** (self.LOW + np.asarray(k) / self.PER_DECADE)
+
+    def add(self, x) -> None:
+        x = np.asarray(x, np.float64)
+        if x.size:
+            x = np.where(np.isnan(x), np.inf, x)
+            np.add.at(self.counts, self._bin(x), 1)
+            self.min, self.max = min(self.min, float(x.min())), max(self.max, float(x.max()))
+
+    @property
+    def count(self) -> int:
+        return int(self.counts.sum())
+
+    def _value(self, rank: int) -> float:
+        """The upper edge of the bin holding the value of `rank` (from 0), capped at the max."""
+        k = int(np.searchsorted(np.cumsum(self.counts), rank + 1))
+        return min(float(self.edge(k + 1)), self.max)
+
+    def quantile(self, q: float) -> float:
+        """NumPy's (linear) quantile with each value replaced by the upper edge of its bin: at or
+        above the exact quantile by at most one bin (2.3 %); q = 1 gives the exact max."""
+        h = (self.count - 1) * q
+        lo, hi = self._value(math.floor(h)), self._value(math.ceil(h))
+        return lo + (h - math.floor(h)) * (hi - lo)
+
+    def coarse(self, lo: float, hi: float, bins: int = 39) -> tuple[np.ndarray, np.ndarray]:
+        """`(edges, counts)` over [lo, hi] in at most `bins` bins, each a run of whole grid bins
+        (exact counts of what falls in them)."""
+        a, b = int(self._bin(lo)), int(self._bin(hi)) + 1
+        starts = np.arange(a, b, max(1, math.ceil((b - a) / bins)))
+        return self.edge(np.append(starts, b)), np.add.reduceat(self.counts[a:b], starts - a)
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepChunk:
+    """One chunk's results, handed to a sweep's `sink` as the chunk finishes: samples `start`,
+    `start + 1`, ... (`indices`), `params[name]` `(len, ...)` and `stats[name]` `(len,)` as in
+    `SweepResult`."""
+
+    start: int
+    params: dict
+    stats: dict
+
+    def __len__(self) -> int:
+        return len(self.stats["success"])
+
+    @property
+    def indices(self) -> np.ndarray:
+        return np.arange(self.start, self.start + len(self))
+
+    def records(self) -> np.ndarray:
+        """One record per sample (a structured array): fields `param_<name>`, then the stats;
+        the rows of `pendax sweep`'s `samples.npy`."""
+        cols = {**{f"param_{k}": v for k, v in self.params.items()}, **self.stats}
+        rec = np.empty(len(self), [(k, v.dtype, v.shape[1:]) for k, v in cols.items()])
+        for k, v in cols.items():
+            rec[k] = v
+        return rec
+
+    def sample(self, i: int) -> dict:
+        """Sample `i` of the chunk (from 0): its global index and parameters (JSON-ready)."""
+        return {"index": self.start + int(i), **{k: v[i].tolist() for k, v in self.params.items()}}
+
+
+@dataclasses.dataclass
+class SweepStats:
+    """Running reductions of a sweep, updated chunk by chunk (`add`): everything `summary()` and
+    `pendax.plots.plot_sweep` need, with no per-sample array (what a streamed sweep returns).
+    Counts, maxima, the first `FAILED_KEPT` failures and the worst sample are exact; quantiles
+    come from the `LogHistogram`s of `HISTOGRAMS`."""
+
+    bound_e: float
+    bound_edot: float
+    beta: float
+    eps: float
+    wall_time_s: float = 0.0
+    devices: int = 0
+    processes: int = 0
+    samples: int = 0
+    succeeded: int = 0
+    within_bounds: int = 0
+    beta_guaranteed: int = 0
+    failed_samples: list = dataclasses.field(default_factory=list)
+    maxima: dict = dataclasses.field(default_factory=dict)
+    worst_sample: dict | None = None
+    worst_score: float = -math.inf
+    histograms: dict = dataclasses.field(
+        default_factory=lambda: {k: LogHistogram() for k in HISTOGRAMS}
+    )
+
+    @classmethod
+    def of(cls, result: SweepResult) -> SweepStats:
+        """The reductions of an in-memory result (its arrays taken as one chunk)."""
+        r = result
+        stats = cls(r.bound_e, r.bound_edot, r.beta, r.eps, r.wall_time_s, r.devices, r.processes)
+        stats.add(SweepChunk(0, r.params, r.stats))
+        return stats
+
+    def add(self, chunk: SweepChunk) -> None:
+        st = chunk.stats
+        ok = st["success"]
+        self.samples += len(chunk)
+        self.succeeded += int(ok.sum())
+        self.within_bounds += int((st["within_bounds"] & ok).sum())
+        self.beta_guaranteed += int(((st["beta_required"] <= self.beta) & ok).sum())
+        room = FAILED_KEPT - len(self.failed_samples)
+        self.failed_samples += [chunk.sample(i) for i in np.flatnonzero(~ok)[:room]]
+        if ok.any():
+            for k in MAXIMA:
+                self.maxima[k] = max(self.maxima.get(k, -math.inf), float(np.max(st[k][ok])))
+        for k, h in self.histograms.items():
+            h.add(st[k][ok])
+        # the worst sample: the first of the largest max(|e_a|/bound_e, |edot_a|/bound_edot),
+        # a failed sample counting as infinite
+        score = np.where(
+            ok, np.maximum(st["max_abs_e"] / self.bound_e, st["max_abs_edot"] / self.bound_edot),
+            np.inf,
+        )  # fmt: skip
+        w = int(np.argmax(score))
+        if score[w] > self.worst_score:
+            self.worst_score = float(score[w])
+            self.worst_sample = {**chunk.sample(w), **{k: v[w].item() for k, v in st.items()}}
+
+    @property
+    def within_bounds_fraction(self) -> float:
+        return self.within_bounds / self.samples
+
+    def histogram(self, key: str) -> LogHistogram:
+        """The histogram of stat `key` (one of `HISTOGRAMS`) over the successful samples."""
+        return self.histograms[key]
+
+    def summary(self) -> dict:
+        """The numbers a user reads at a glance (JSON-serialisable); the quantiles of max |e_a|
+        and max |ė_a| are `LogHistogram.quantile`s (key `quantiles` says so)."""
+        n, wall = self.samples, self.wall_time_s
+
+        def quant(key):
+            h = self.histograms[key]
+            return {f"q{int(q * 100)}": h.quantile(q) for q in QUANTILES} if h.count else {}
+
+        return {
+            "samples": n,
+            "succeeded": self.succeeded,
+            "failed": n - self.succeeded,
+            "failed_samples": list(self.failed_samples),
+            "within_bounds_fraction": self.within_bounds_fraction,
+            "bound_e": self.bound_e,
+            "bound_edot": self.bound_edot,
+            "max_abs_e_quantiles": quant("max_abs_e"),
+            "max_abs_edot_quantiles": quant("max_abs_edot"),
+            "quantiles": f"from log bins ({LogHistogram.PER_DECADE} per decade): at most 2.3 % "
+            "above the exact value; q100 exact",
+            "max_norm_s_max": self.maxima.get("max_norm_s"),
+            "worst_sample": self.worst_sample,
+            "beta": self.beta,
+            "beta_required_max": self.maxima.get("beta_required"),
+            "beta_guaranteed_fraction": self.beta_guaranteed / n,
+            "peak_abs_Qu_max": self.maxima.get("peak_abs_Qu"),
+            "wall_time_s": wall,
+            "samples_per_second": n / wall if wall > 0 else None,
+            "devices": self.devices,
+            "processes": self.processes,
+        }
+
+
 @dataclasses.dataclass(frozen=True)
 class SweepResult:
     """Per-sample results of a sweep (NumPy arrays of length `samples`) and what produced them.
@@ -112,52 +311,35 @@ class SweepResult:
     devices: int
     processes: int
 
+    @property
+    def samples(self) -> int:
+        return len(self.stats["success"])
+
+    @property
+    def succeeded(self) -> int:
+        return int(self.stats["success"].sum())
+
+    @property
+    def within_bounds_fraction(self) -> float:
+        return float(np.mean(self.stats["within_bounds"] & self.stats["success"]))
+
+    def histogram(self, key: str) -> LogHistogram:
+        """The `LogHistogram` of stat `key` over the successful samples."""
+        h = LogHistogram()
+        h.add(self.stats[key][self.stats["success"]])
+        return h
+
     def summary(self) -> dict:
-        """The numbers a user reads at a glance (JSON-serialisable)."""
-        st = self.stats
-        ok = st["success"]
-        n = len(ok)
-        qs = (0.5, 0.9, 0.99, 1.0)
-
-        def quant(x):
-            x = x[ok]
-            return {f"q{int(q * 100)}": float(np.quantile(x, q)) for q in qs} if len(x) else {}
-
-        failed = np.flatnonzero(~ok)
-        score = np.where(
-            ok,
-            np.maximum(st["max_abs_e"] / self.bound_e, st["max_abs_edot"] / self.bound_edot),
-            np.inf,
-        )
-        worst = int(np.argmax(score))
-        return {
-            "samples": n,
-            "succeeded": int(ok.sum()),
-            "failed": int((~ok).sum()),
-            "failed_samples": [
-                {"index": int(i), **{k: v[i].tolist() for k, v in self.params.items()}}
-                for i in failed[:50]
-            ],
-            "within_bounds_fraction": float(np.mean(st["within_bounds"] & ok)),
-            "bound_e": self.bound_e,
-            "bound_edot": self.bound_edot,
-            "max_abs_e_quantiles": quant(st["max_abs_e"]),
-            "max_abs_edot_quantiles": quant(st["max_abs_edot"]),
-            "max_norm_s_max": float(np.max(st["max_norm_s"][ok])) if ok.any() else None,
-            "worst_sample": {
-                "index": worst,
-                **{k: v[worst].tolist() for k, v in self.params.items()},
-                **{k: (v[worst].item()) for k, v in st.items()},
-            },
-            "beta": self.beta,
-            "beta_required_max": float(np.max(st["beta_required"][ok])) if ok.any() else None,
-            "beta_guaranteed_fraction": float(np.mean((st["beta_required"] <= self.beta) & ok)),
-            "peak_abs_Qu_max": float(np.max(st["peak_abs_Qu"][ok])) if ok.any() else None,
-            "wall_time_s": self.wall_time_s,
-            "samples_per_second": n / self.wall_time_s if self.wall_time_s > 0 else None,
-            "devices": self.devices,
-            "processes": self.processes,
-        }
+        """`SweepStats.summary()` of these arrays, with exact quantiles."""
+        s = SweepStats.of(self).summary()
+        ok = self.stats["success"]
+        for key in ("max_abs_e", "max_abs_edot"):
+            x = self.stats[key][ok]
+            s[f"{key}_quantiles"] = (
+                {f"q{int(q * 100)}": float(np.quantile(x, q)) for q in QUANTILES} if len(x) else {}
+            )
+        s["quantiles"] = "exact"
+        return s
 
 
 def sweep(
@@ -169,14 +351,13 @@ def sweep(
     samples: int,
     seed: int = 0,
     **kwargs,
-) -> SweepResult:
+) -> SweepResult | SweepStats:
     """Simulate `samples` actual pendulums drawn from `model` (seeded by `seed`) against the
     nominal system `p` under `controller` + `smc`, all starting at rest at `theta0`.
 
     Sample `i` is drawn from `fold_in(PRNGKey(seed), i)`, so it is the same whatever the sample
-    count, chunking, device or process count; each chunk draws its own samples, so memory is
-    bounded by the chunk (plus the per-sample results). Keyword arguments as for
-    `sweep_pendulums`.
+    count, chunking, device or process count; each chunk draws its own samples. Keyword
+    arguments as for `sweep_pendulums` (`sink=` streams the results instead of keeping them).
     """
     if not (isinstance(samples, int | np.integer) and samples > 0):
         raise ValueError(f"samples: must be a positive integer, got {samples!r}.")
@@ -185,7 +366,7 @@ def sweep(
     key = jax.random.PRNGKey(seed)
     model.sample(key, p, 1)  # checks the model against p before any compute
     draw = lambda idx: model.sample_at(key, p, idx)
-    return _sweep(p, controller, smc, theta0, int(samples), draw, **kwargs)
+    return _run(p, controller, smc, theta0, int(samples), draw, **kwargs)
 
 
 def sweep_pendulums(
@@ -206,7 +387,8 @@ def sweep_pendulums(
     devices: list | None = None,
     progress: bool = False,
     callback: Callable[[int, int, float], None] | None = None,
-) -> SweepResult:
+    sink: Callable[[SweepChunk], None] | None = None,
+) -> SweepResult | SweepStats:
     """Simulate the batch `actuals` (a `Pendulum` whose arrays have a leading sample axis)
     against the nominal system; the engine behind `sweep`.
 
@@ -217,9 +399,14 @@ def sweep_pendulums(
     devices and processes. They do depend on `chunk_size`, the lane count of the program
     (XLA compiles another width apart; module docstring of `pendax._distributed`). A sweep
     smaller than `chunk_size` × devices uses only as many devices as it fills. Under
-    `jax.distributed` each process runs every `process_count`-th chunk and the results are
-    all-gathered. Memory is bounded by the chunk, whatever the sample count. Failures
-    (`throw=False` per sample) are counted and reported with their parameters.
+    `jax.distributed` each process runs every `process_count`-th chunk, and each round of
+    chunks is all-gathered. Failures (`throw=False` per sample) are counted and reported with
+    their parameters. `callback(done, total, elapsed_s)` follows this process's chunks.
+
+    Without `sink`, returns a `SweepResult` (per-sample arrays in memory). With it,
+    `sink(SweepChunk)` receives every chunk in sample order as it finishes (on every process)
+    and the engine keeps none, so memory is bounded by the chunk whatever the sample count;
+    returns the `SweepStats`.
 
     `rtol`/`atol` apply to the error state (atol 1e-14 resolves errors of ~1e-10); the nominal
     solve uses `nominal_rtol`/`nominal_atol`, tight because the error dynamics are driven by its
@@ -236,19 +423,45 @@ def sweep_pendulums(
         pick = lambda x: x[idx]
         return {k: pick(v) for k, v in params.items()}, jax.tree_util.tree_map(pick, actuals)
 
-    return _sweep(p, controller, smc, theta0, samples, draw, t1=t1, rtol=rtol, atol=atol,
-                  nominal_rtol=nominal_rtol, nominal_atol=nominal_atol, chunk_size=chunk_size,
-                  max_steps=max_steps, devices=devices, progress=progress, callback=callback)  # fmt: skip
+    return _run(p, controller, smc, theta0, samples, draw, t1=t1, rtol=rtol, atol=atol,
+                nominal_rtol=nominal_rtol, nominal_atol=nominal_atol, chunk_size=chunk_size,
+                max_steps=max_steps, devices=devices, progress=progress, callback=callback,
+                sink=sink)  # fmt: skip
+
+
+def _run(p, controller, smc, theta0, samples, draw, sink=None, **kwargs):
+    """`_sweep` into `sink` and its `SweepStats`, or, without a sink, into a `SweepResult`."""
+    if sink is not None and not callable(sink):
+        raise ValueError(f"sink: must be callable (it receives each SweepChunk), got {sink!r}.")
+    bounds = dict(bound_e=float(smc.bound_e), bound_edot=float(smc.bound_edot),
+                  beta=float(smc.beta), eps=float(smc.eps))  # fmt: skip
+    if sink is None:
+        parts = []
+        wall, nd = _sweep(p, controller, smc, theta0, samples, draw, parts.append, **kwargs)
+        cat = lambda name: {k: np.concatenate([getattr(c, name)[k] for c in parts])
+                            for k in getattr(parts[0], name)}  # fmt: skip
+        return SweepResult(cat("params"), cat("stats"), **bounds, wall_time_s=wall, devices=nd,
+                           processes=jax.process_count())  # fmt: skip
+    stats = SweepStats(**bounds, processes=jax.process_count())
+
+    def both(chunk):
+        stats.add(chunk)
+        sink(chunk)
+
+    stats.wall_time_s, stats.devices = _sweep(p, controller, smc, theta0, samples, draw, both,
+                                              **kwargs)  # fmt: skip
+    return stats
 
 
 def _sweep(
-    p, controller, smc, theta0, samples: int, draw: Callable, *, t1: float = 25.0,
+    p, controller, smc, theta0, samples: int, draw: Callable, sink: Callable, *, t1: float = 25.0,
     rtol: float = 1e-7, atol: float = 1e-14, nominal_rtol: float = 1e-10,
     nominal_atol: float = 1e-12, chunk_size: int = 64, max_steps: int = 20_000,
     devices: list | None = None, progress: bool = False, callback: Callable | None = None,
-) -> SweepResult:  # fmt: skip
-    """The engine of `sweep` and `sweep_pendulums`: `draw(indices) -> (values, actuals)`
-    gives the samples of one chunk."""
+) -> tuple[float, int]:  # fmt: skip
+    """The engine of `sweep` and `sweep_pendulums`: `draw(indices) -> (values, actuals)` gives
+    the samples of one chunk, `sink(SweepChunk)` takes its results; returns the wall time and
+    the device count."""
     if not (isinstance(chunk_size, int | np.integer) and chunk_size > 0):
         raise ValueError(f"chunk_size: must be a positive integer, got {chunk_size!r}.")
     _check_tolerances(rtol, atol, t1)
@@ -264,40 +477,47 @@ def _sweep(
     nominal = solve_nominal_dense(p, controller, theta0, t1, nominal_rtol, nominal_atol)
     n_chunks = int(math.ceil(samples / chunk))
     mine = process_chunks(n_chunks)
+    pcount = jax.process_count()
     run = device_map(_TrackOne(float(t1), float(rtol), float(atol), int(max_steps)), tuple(devices))
     shared = (nominal, p, controller, smc, theta_f)
-    results = []
+
+    def compute(c):
+        values, sub = draw(chunk_indices(c, chunk, samples))
+        out = run(shared, sub)
+        out.update({f"param_{k}": v for k, v in values.items()})
+        return jax.tree_util.tree_map(np.asarray, out)
+
     bar = None
     if progress:
         from tqdm.auto import tqdm
 
         bar = tqdm(total=len(mine) * chunk, unit="sample", desc="sweep")
-    for j, c in enumerate(mine):
-        idx = chunk_indices(c, chunk, samples)
-        values, sub = draw(idx)
-        out = run(shared, sub)
-        out.update({f"param_{k}": v for k, v in values.items()})
-        results.append(jax.tree_util.tree_map(np.asarray, out))
-        if bar is not None:
-            el = time.perf_counter() - t_start
+    # round r: process q runs chunk r * pcount + q; a process without one in the last round
+    # recomputes the last chunk as its stand-in in the all-gather (it would wait there anyway)
+    for r in range(math.ceil(n_chunks / pcount)):
+        out = compute(mine[r] if r < len(mine) else n_chunks - 1)
+        el = time.perf_counter() - t_start
+        if r < len(mine) and bar is not None:
             bar.update(chunk)
-            bar.set_postfix(samples_per_s=f"{(j + 1) * chunk / el:.2f}")
-        if callback is not None:
-            callback(j + 1, len(mine), time.perf_counter() - t_start)
+            bar.set_postfix(samples_per_s=f"{(r + 1) * chunk / el:.2f}")
+        if r < len(mine) and callback is not None:
+            callback(r + 1, len(mine), el)
+        got = gather_chunks({k: v[None] for k, v in out.items()}, pcount)  # (pcount, chunk)
+        for q, c in enumerate(range(r * pcount, min((r + 1) * pcount, n_chunks))):
+            sink(_chunk(c, chunk, samples, {k: v[q] for k, v in got.items()}, smc))
     if bar is not None:
         bar.close()
-    stacked = {k: np.stack([r[k] for r in results]) for k in results[0]}  # (my_chunks, chunk)
-    stacked = gather_chunks(stacked, n_chunks)
-    flat = {k: v.reshape(-1, *v.shape[2:])[:samples] for k, v in stacked.items()}
-    params = {k[len("param_") :]: v for k, v in flat.items() if k.startswith("param_")}
-    stats = {k: v for k, v in flat.items() if not k.startswith("param_")}
+    return time.perf_counter() - t_start, nd
+
+
+def _chunk(c: int, chunk: int, samples: int, out: dict, smc) -> SweepChunk:
+    """The `SweepChunk` of chunk `c` from its raw results `out` (`chunk` lanes, the padding
+    dropped)."""
+    size = min(chunk, samples - c * chunk)
+    params = {k[len("param_") :]: v[:size] for k, v in out.items() if k.startswith("param_")}
+    stats = {k: v[:size] for k, v in out.items() if not k.startswith("param_")}
     stats["success"] = stats["success"].astype(bool)
     stats["within_bounds"] = (stats["max_abs_e"] <= float(smc.bound_e)) & (
         stats["max_abs_edot"] <= float(smc.bound_edot)
     )
-    wall = time.perf_counter() - t_start
-    return SweepResult(
-        params=params, stats=stats,
-        bound_e=float(smc.bound_e), bound_edot=float(smc.bound_edot), beta=float(smc.beta),
-        eps=float(smc.eps), wall_time_s=wall, devices=nd, processes=jax.process_count(),
-    )  # fmt: skip
+    return SweepChunk(c * chunk, params, stats)

@@ -303,37 +303,28 @@ def animate(p: Pendulum, t, theta, path, fps: int = 10, speed: float = 1.0, titl
 
 def plot_sweep(result, title="Monte-Carlo sweep", path=None):
     """Histograms of max |e_a| and max |ė_a| against the Eq. (45) bounds, and the β that
-    Eq. (53) required per sample against the β used."""
-    st = result.stats
-    ok = st["success"]
+    Eq. (53) required per sample against the β used, over the successful samples of `result`:
+    a `SweepResult` or the `SweepStats` of a streamed sweep (its `histogram`s)."""
     fig, axes = plt.subplots(1, 3, figsize=(14, 3.8))
-    for ax, key, bound, lab in (
-        (axes[0], "max_abs_e", result.bound_e, r"max $|e_{a,i}|$ (rad)"),
-        (axes[1], "max_abs_edot", result.bound_edot, r"max $|\dot e_{a,i}|$ (rad/s)"),
-    ):
-        x = np.maximum(st[key][ok], 1e-300)
-        lo = min(x.min(), bound) / 3
-        bins = np.logspace(np.log10(lo), np.log10(max(x.max(), bound) * 3), 40)
-        ax.hist(x, bins=bins)
-        ax.axvline(bound, color="r", ls="--", label="Eq. (45) bound")
+    for ax, key, ref, margin, lab, ref_lab in (
+        (axes[0], "max_abs_e", result.bound_e, 3, r"max $|e_{a,i}|$ (rad)", "Eq. (45) bound"),
+        (axes[1], "max_abs_edot", result.bound_edot, 3, r"max $|\dot e_{a,i}|$ (rad/s)",
+         "Eq. (45) bound"),
+        (axes[2], "beta_required", result.beta, 2, "β required by Eq. (53)",
+         f"β used = {result.beta:g}"),
+    ):  # fmt: skip
+        h = result.histogram(key)
+        lo, hi = max(min(h.min, ref), 1e-300) / margin, max(h.max, ref) * margin
+        edges, counts = h.coarse(lo, hi)
+        ax.stairs(counts, edges, fill=True)
+        ax.axvline(ref, color="r", ls="--", label=ref_lab)
         ax.set_xscale("log")
         ax.set_xlabel(lab)
         ax.set_ylabel("samples")
         ax.yaxis.set_major_locator(MaxNLocator(integer=True))
         ax.legend(fontsize=8)
-    b = st["beta_required"][ok]
-    bins = np.logspace(
-        np.log10(max(b.min(), 1e-300) / 2), np.log10(max(b.max(), result.beta) * 2), 40
-    )
-    axes[2].hist(b, bins=bins)
-    axes[2].axvline(result.beta, color="r", ls="--", label=f"β used = {result.beta:g}")
-    axes[2].set_xscale("log")
-    axes[2].set_xlabel("β required by Eq. (53)")
-    axes[2].set_ylabel("samples")
-    axes[2].yaxis.set_major_locator(MaxNLocator(integer=True))
-    axes[2].legend(fontsize=8)
-    fig.suptitle(f"{title}: {ok.sum()}/{len(ok)} succeeded, "
-                 f"{np.mean(st['within_bounds'] & ok):.1%} within bounds")  # fmt: skip
+    fig.suptitle(f"{title}: {result.succeeded}/{result.samples} succeeded, "
+                 f"{result.within_bounds_fraction:.1%} within bounds")  # fmt: skip
     fig.tight_layout()
     return _save(fig, path)
 

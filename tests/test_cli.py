@@ -6,6 +6,8 @@ import numpy as np
 import pytest
 
 from pendax._cli import main
+from pendax._outputs import MANIFEST, prepare_folder, stream_records
+from pendax._sweeps import SweepChunk
 
 pytestmark = pytest.mark.slow  # paper-scale solves or subprocesses: not in `make test-fast`
 
@@ -93,24 +95,63 @@ def test_bad_arguments_exit_nonzero(argv, capsys):
     assert "error" in capsys.readouterr().err
 
 
-def test_sweep_writes_the_report(tmp_path):
+def test_sweep_writes_the_report(tmp_path, capsys, monkeypatch):
+    """`pendax sweep` streams one record per sample to `samples.npy`, which loads back (memory-
+    mapped) and matches the summary; a folder it wrote is refused without --force; a crash
+    leaves no samples.npy nor a temporary; --force replaces only what pendax wrote."""
     out = tmp_path / "sweep"
-    argv = ["sweep", "--samples", "5", "--chunk", "3", "--t1", "1.0", "--out", str(out),
-            "--quiet"]  # fmt: skip
-    assert main(argv) == 0
-    for f in ("sweep.npz", "summary.json", "histograms.png", "worst_sample_tracking.png"):
+    argv = ["sweep", "--chunk", "3", "--t1", "1.0", "--out", str(out), "--quiet"]
+    assert main([*argv, "--samples", "5"]) == 0
+    files = ["samples.npy", "summary.json", "histograms.png", "worst_sample_tracking.png"]
+    for f in files:
         assert (out / f).is_file() and (out / f).stat().st_size > 0, f
+    assert sorted(p.name for p in out.iterdir()) == sorted([*files, MANIFEST])
+    assert sorted(json.loads((out / MANIFEST).read_text())) == sorted(files)
     s = json.loads((out / "summary.json").read_text())
     for k in ("samples", "succeeded", "failed", "within_bounds_fraction", "max_abs_e_quantiles",
               "max_abs_edot_quantiles", "worst_sample", "beta_required_max", "wall_time_s",
               "samples_per_second", "devices"):  # fmt: skip
         assert k in s, k
-    z = np.load(out / "sweep.npz")
+    z = np.load(out / "samples.npy", mmap_mode="r")
+    assert isinstance(z, np.memmap) and z.shape == (5,)
     assert s["samples"] == 5 and s["succeeded"] == int(z["success"].sum()) == 5
     assert z["param_density"].shape == (5, 10)
     assert np.all(np.abs(z["param_density"] - 7850.0) <= 150.0)
     score = np.maximum(z["max_abs_e"] / s["bound_e"], z["max_abs_edot"] / s["bound_edot"])
-    assert s["worst_sample"]["index"] == int(np.argmax(score))
+    w = int(np.argmax(score))
+    assert s["worst_sample"]["index"] == w
+    assert s["worst_sample"]["density"] == z["param_density"][w].tolist()
+    assert s["beta_required_max"] == z["beta_required"].max()
+    assert s["max_norm_s_max"] == z["max_norm_s"].max()
+    assert s["within_bounds_fraction"] == z["within_bounds"].mean()
+    assert s["max_abs_e_quantiles"]["q100"] == z["max_abs_e"].max()
+    exact = np.quantile(z["max_abs_e"], 0.5)
+    assert exact * (1 - 1e-12) <= s["max_abs_e_quantiles"]["q50"] <= exact * 10**0.01
+    capsys.readouterr()
+    assert main([*argv, "--samples", "5"]) == 2  # results there: refused before any compute
+    assert "not empty" in capsys.readouterr().err
+
+    def crash(self):
+        held = json.loads((out / MANIFEST).read_text())
+        assert [n for n in held if n.startswith(".samples.tmp")], held  # --force would clear it
+        raise RuntimeError("simulated crash")
+
+    (out / "notes.txt").write_text("mine")
+    with monkeypatch.context() as m:
+        m.setattr(SweepChunk, "records", crash)
+        assert main([*argv, "--samples", "5", "--force", "--no-figures"]) == 2
+    assert "simulated crash" in capsys.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == [MANIFEST, "notes.txt"]
+    assert json.loads((out / MANIFEST).read_text()) == []
+    assert main([*argv, "--force", "--no-figures", "--samples", "2"]) == 0
+    assert np.load(out / "samples.npy").shape == (2,) and (out / "notes.txt").read_text() == "mine"
+    # a killed run leaves its temporary, listed in the manifest: --force clears it
+    with pytest.raises(RuntimeError, match="1 of 3 rows"):
+        with stream_records(out / "more.npy", 3, out) as append:
+            append(np.zeros(1))
+            (left,) = out.glob(".more.tmp*")
+            prepare_folder(out, force=True)
+            assert not left.exists() and sorted(p.name for p in out.iterdir()) == ["notes.txt"]
     with pytest.raises(SystemExit) as err:
         main(["sweep", "--samples", "0", "--out", str(out)])
     assert err.value.code == 2

@@ -1,17 +1,23 @@
-"""Monte-Carlo sweeps: batching, determinism, device/process invariance, failures, chunking."""
+"""Monte-Carlo sweeps: batching, determinism, device/process invariance, failures, chunking,
+streaming."""
 
+import gc
 import json
 import os
 import socket
 import subprocess
 import sys
+import tracemalloc
+import weakref
 from pathlib import Path
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import pendax as px
+from pendax import _sweeps
 
 pytestmark = pytest.mark.slow  # paper-scale solves or subprocesses: not in `make test-fast`
 
@@ -47,16 +53,28 @@ def _take(batch, i):
 
 
 def test_batch_equals_single_samples(small):
+    """A sample's numbers do not depend on the other samples of its chunk: exactly so in the
+    same lane; in another lane of the same program to round-off (XLA's CPU code for the O(n)
+    route is not the same in every lane of some widths: measured 1.5e-22 in max |e_a| between
+    lanes 0 and 4 of 5, 7e-12 relative; README, sweeps)."""
     case, model = small
     vals, actuals = model.sample(px_key(3), case.p, 5)
     batch = px.sweep_pendulums(
         case.p, case.controller, case.smc, case.theta0, actuals, t1=0.5, chunk_size=5
     )
+    others = jax.tree_util.tree_map(lambda x: x[::-1], actuals)  # the same samples, other lanes
+    rev = px.sweep_pendulums(case.p, case.controller, case.smc, case.theta0, others, t1=0.5,
+                             chunk_size=5)  # fmt: skip
+    for k in KEYS:  # the middle sample keeps its lane: bit for bit
+        np.testing.assert_array_equal(rev.stats[k][2], batch.stats[k][2], err_msg=k)
     for i in range(5):
         one = px.sweep_pendulums(case.p, case.controller, case.smc, case.theta0, _take(actuals, i), t1=0.5,
                                  chunk_size=5)  # fmt: skip
-        for k in KEYS:
-            np.testing.assert_array_equal(one.stats[k][0], batch.stats[k][i], err_msg=k)
+        assert one.stats["steps"][0] == batch.stats["steps"][i]
+        for k in ("max_abs_e", "max_abs_edot", "max_norm_s"):  # atol of the error state: 1e-14
+            assert abs(one.stats[k][0] - batch.stats[k][i]) <= 1e-16, k
+        for k in ("peak_abs_Qu", "beta_required", "final_error"):
+            np.testing.assert_allclose(one.stats[k][0], batch.stats[k][i], rtol=1e-8, err_msg=k)
     # a truly unbatched run (one lane) agrees to far below the error-state tolerance (atol 1e-14)
     lone = px.sweep_pendulums(case.p, case.controller, case.smc, case.theta0, _take(actuals, 2), t1=0.5,
                               chunk_size=1)  # fmt: skip
@@ -93,13 +111,79 @@ def test_same_seed_same_results_and_chunking(small):
     assert s["samples"] == 7 and s["succeeded"] == 7 and s["within_bounds_fraction"] == 1.0
 
 
-def test_failed_sample_reported_with_parameters(small):
+def test_failed_sample_reported_with_parameters(small, monkeypatch):
     case, model = small
     r = _run(case, model, 3, chunk_size=3, max_steps=5)
     assert not r.stats["success"].any()
     s = r.summary()
     assert s["failed"] == 3 and len(s["failed_samples"]) == 3
     np.testing.assert_allclose(s["failed_samples"][1]["density"], r.params["density"][1])
+    assert s["worst_sample"]["index"] == 0 and s["beta_required_max"] is None
+    monkeypatch.setattr(_sweeps, "FAILED_KEPT", 2)  # the list is bounded: the first ones
+    assert [f["index"] for f in r.summary()["failed_samples"]] == [0, 1]
+
+
+# what a summary holds apart from the timing and the quantiles (exact in memory, binned streamed)
+_NOT_COMPARED = ("wall_time_s", "samples_per_second", "quantiles", "max_abs_e_quantiles",
+                 "max_abs_edot_quantiles")  # fmt: skip
+
+
+def test_streamed_chunks_equal_the_in_memory_results(small):
+    """`sink=` gets every chunk in sample order, bit for bit the in-memory per-sample results,
+    and the streamed reductions give the in-memory summary (quantiles within one log bin)."""
+    case, model = small
+    mem = _run(case, model, 7, chunk_size=3)
+    chunks = []
+    st = _run(case, model, 7, chunk_size=3, sink=chunks.append)
+    assert isinstance(st, _sweeps.SweepStats)
+    assert [(c.start, len(c)) for c in chunks] == [(0, 3), (3, 3), (6, 1)]
+    np.testing.assert_array_equal(np.concatenate([c.indices for c in chunks]), np.arange(7))
+    rec = np.concatenate([c.records() for c in chunks])
+    cols = {"param_density": mem.params["density"], **mem.stats}
+    assert rec.dtype.names == tuple(cols)
+    for k, v in cols.items():
+        assert rec[k].dtype == v.dtype, k
+        np.testing.assert_array_equal(rec[k], v, err_msg=k)
+    a, b = st.summary(), mem.summary()
+    assert {k: v for k, v in a.items() if k not in _NOT_COMPARED} == {
+        k: v for k, v in b.items() if k not in _NOT_COMPARED
+    }
+    for key in ("max_abs_e_quantiles", "max_abs_edot_quantiles"):
+        assert a[key]["q100"] == b[key]["q100"]
+        for q, exact in b[key].items():
+            assert exact * (1 - 1e-12) <= a[key][q] <= exact * 10**0.01 * (1 + 1e-12), (key, q)
+    with pytest.raises(ValueError, match="sink"):
+        _run(case, model, 7, chunk_size=3, sink="samples.npy")
+
+
+def test_streamed_sweep_keeps_nothing_per_sample(small):
+    """With a sink, memory is bounded by the chunk: no chunk outlives its sink call, and 16x the
+    samples (4096 vs 256, chunks of 64) peak at the same Python-side memory (tracemalloc, NumPy
+    arrays included; cyclic garbage collected at every chunk), where keeping the per-sample
+    results costs >= 82 B a sample (the in-memory path: ~200 B, 0.8 MB more at 4096)."""
+    case, model = small
+    kw = dict(chunk_size=64, t1=0.05)
+    _run(case, model, 64, **kw)  # compiles
+    refs, peak = [], {}
+
+    def sink(chunk):
+        gc.collect()  # fast: the heap before the sweep is frozen
+        assert not refs or refs[-1]() is None  # the previous chunk is gone
+        refs.append(weakref.ref(chunk))
+
+    gc.collect()
+    gc.freeze()
+    try:
+        for n in (256, 4096):
+            tracemalloc.start()
+            st = _run(case, model, n, sink=sink, **kw)
+            peak[n] = tracemalloc.get_traced_memory()[1]
+            tracemalloc.stop()
+            assert st.samples == st.succeeded == n
+            refs.clear()
+    finally:
+        gc.unfreeze()
+    assert peak[4096] - peak[256] < 0.25 * 82 * (4096 - 256), peak
 
 
 def _worker(out, *extra, env=None):
@@ -161,18 +245,19 @@ def test_cli_sweep_does_not_depend_on_the_device_count_in_the_paper_setting(tmp_
     assert r1.returncode == 0, r1.stderr[-2000:]
     r2 = _cli_sweep(tmp_path / "two", {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
     assert r2.returncode == 0, r2.stderr[-2000:]
-    a, b = (np.load(tmp_path / d / "sweep.npz") for d in ("one", "two"))
+    a, b = (np.load(tmp_path / d / "samples.npy") for d in ("one", "two"))
     assert json.loads((tmp_path / "two" / "summary.json").read_text())["devices"] == 2
     assert json.loads((tmp_path / "one" / "summary.json").read_text())["devices"] == 1
-    assert set(a.files) == set(b.files) and "steps" in a.files
-    for k in a.files:
+    assert a.dtype == b.dtype and "steps" in a.dtype.names and len(a) == 80
+    for k in a.dtype.names:
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
 
 def test_cli_sweep_runs_as_two_processes_from_the_command_line(tmp_path):
     """`pendax sweep --coordinator ... --num-processes 2 --process-id I` (the README's
-    two-process example on one machine) gives the one-process results, bit for bit."""
-    base = ["--samples", "8", "--chunk", "2", "--t1", "0.5", "--seed", "11", "--no-figures",
+    two-process example on one machine) gives the one-process results, bit for bit; 3 chunks,
+    so the second round has a chunk for process 0 only."""
+    base = ["--samples", "6", "--chunk", "2", "--t1", "0.5", "--seed", "11", "--no-figures",
             "--quiet"]  # fmt: skip
     cmd = [sys.executable, "-m", "pendax._cli", "sweep", *base]
     one = subprocess.run([*cmd, "--out", str(tmp_path / "one")], capture_output=True, text=True,
@@ -201,9 +286,10 @@ def test_cli_sweep_runs_as_two_processes_from_the_command_line(tmp_path):
     for pr in procs:
         _, err = pr.communicate(timeout=900)
         assert pr.returncode == 0, err[-2000:]
-    a, b = (np.load(tmp_path / d / "sweep.npz") for d in ("one", "two"))
+    a, b = (np.load(tmp_path / d / "samples.npy") for d in ("one", "two"))
     assert json.loads((tmp_path / "two" / "summary.json").read_text())["processes"] == 2
-    for k in a.files:
+    assert a.dtype == b.dtype and len(a) == 6
+    for k in a.dtype.names:
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
 
