@@ -5,6 +5,11 @@
 VENV ?= .venv
 PY := $(VENV)/bin/python
 ARGS ?=
+# pytest-xdist workers for `test` / `test-fast` (one per core; tests are spread one by one,
+# except the modules marked `xdist_group`, whose module-scoped solves run once on one worker);
+# `make test JOBS=0` runs in one process
+JOBS ?= auto
+PYTEST := $(PY) -m pytest $(if $(filter 0,$(JOBS)),,-n $(JOBS) --dist loadgroup)
 # pip constraints for the venv: the measured-good jax/jaxlib that `make test` (and so CI) runs;
 # `make venv CONSTRAINTS=` installs the newest releases pyproject.toml allows instead
 CONSTRAINTS ?= constraints.txt
@@ -57,12 +62,12 @@ reproduce-all: venv
 
 test: venv
 	$(PY) -m ruff check pendax tests benchmarks notebooks
-	$(PY) -m pytest $(ARGS)
+	$(PYTEST) $(ARGS)
 
 # everyday tier: the unit and physics tests, no paper-scale solve or subprocess (CI runs `test`)
 test-fast: venv
 	$(PY) -m ruff check pendax tests benchmarks notebooks
-	$(PY) -m pytest -m "not slow" $(ARGS)
+	$(PYTEST) -m "not slow" $(ARGS)
 
 lint: venv
 	$(PY) -m ruff check pendax tests benchmarks notebooks

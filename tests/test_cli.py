@@ -9,7 +9,9 @@ from pendax._cli import main
 from pendax._outputs import MANIFEST, prepare_folder, stream_records
 from pendax._sweeps import SweepChunk
 
-pytestmark = pytest.mark.slow  # paper-scale solves or subprocesses: not in `make test-fast`
+# slow: paper-scale solves or subprocesses, not in `make test-fast`; one xdist worker for the
+# whole module, so its module-scoped solves are computed once
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("cli")]
 
 NOMINAL_FILES = [
     "angles.png", "errors.png", "lyapunov.png", "torques.png", "final_configuration.png",

@@ -15,7 +15,9 @@ import pytest
 
 import pendax as px
 
-pytestmark = pytest.mark.slow  # paper-scale solves or subprocesses: not in `make test-fast`
+# slow: paper-scale solves or subprocesses, not in `make test-fast`; one xdist worker for the
+# whole module, so its module-scoped solves are computed once
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("simulate")]
 
 CASES = {"i": np.pi, "ii": 5 * np.pi / 4, "iii": 3 * np.pi}
 GAINS = dict(a1=1.0, a2=1.0, a12=0.5)  # α = 2 a12 / a2 = 1

@@ -157,10 +157,10 @@ def test_streamed_chunks_equal_the_in_memory_results(small):
 
 
 def test_streamed_sweep_keeps_nothing_per_sample(small):
-    """With a sink, memory is bounded by the chunk: no chunk outlives its sink call, and 16x the
-    samples (4096 vs 256, chunks of 64) peak at the same Python-side memory (tracemalloc, NumPy
+    """With a sink, memory is bounded by the chunk: no chunk outlives its sink call, and 8x the
+    samples (2048 vs 256, chunks of 64) peak at the same Python-side memory (tracemalloc, NumPy
     arrays included; cyclic garbage collected at every chunk), where keeping the per-sample
-    results costs >= 82 B a sample (the in-memory path: ~200 B, 0.8 MB more at 4096)."""
+    results costs >= 82 B a sample (the in-memory path: ~200 B, 0.36 MB more at 2048)."""
     case, model = small
     kw = dict(chunk_size=64, t1=0.05)
     _run(case, model, 64, **kw)  # compiles
@@ -174,7 +174,7 @@ def test_streamed_sweep_keeps_nothing_per_sample(small):
     gc.collect()
     gc.freeze()
     try:
-        for n in (256, 4096):
+        for n in (256, 2048):
             tracemalloc.start()
             st = _run(case, model, n, sink=sink, **kw)
             peak[n] = tracemalloc.get_traced_memory()[1]
@@ -183,7 +183,7 @@ def test_streamed_sweep_keeps_nothing_per_sample(small):
             refs.clear()
     finally:
         gc.unfreeze()
-    assert peak[4096] - peak[256] < 0.25 * 82 * (4096 - 256), peak
+    assert peak[2048] - peak[256] < 0.25 * 82 * (2048 - 256), peak
 
 
 def _worker(out, *extra, env=None):

@@ -15,7 +15,9 @@ import pytest
 import pendax as tu
 from pendax._tuning import _check_iteration
 
-pytestmark = pytest.mark.slow  # paper-scale solves or subprocesses: not in `make test-fast`
+# slow: paper-scale solves or subprocesses, not in `make test-fast`; one xdist worker for the
+# whole module, so its module-scoped solves are computed once
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("tuning")]
 
 N, T = 3, 0.5  # before the A = 0 grazing (t* ~ 0.64 s): the trajectory is smooth
 # AD vs central FD, relative (the bound). Measured: nominal ~1e-8, uncertain <= 8e-6.

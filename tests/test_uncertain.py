@@ -11,7 +11,9 @@ import pytest
 
 import pendax as px
 
-pytestmark = pytest.mark.slow  # paper-scale solves or subprocesses: not in `make test-fast`
+# slow: paper-scale solves or subprocesses, not in `make test-fast`; one xdist worker for the
+# whole module, so its module-scoped solves are computed once
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("uncertain")]
 
 CASES = {"i": np.pi, "ii": 5 * np.pi / 4, "iii": 3 * np.pi}
 
