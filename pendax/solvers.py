@@ -35,26 +35,5 @@ print(sol.ys[-1], rosenbrock_stats(solver, sol))
 ```
 """
 
-from ._solver import (
-    ROS34PW2,
-    AbstractRosenbrock,
-    AbstractWMethod,
-    Rodas4,
-    Rodas5P,
-    RosenbrockInterpolation,
-    RosenbrockTableau,
-    WState,
-    rosenbrock_stats,
-)
-
-__all__ = [
-    "AbstractRosenbrock",
-    "AbstractWMethod",
-    "ROS34PW2",
-    "Rodas4",
-    "Rodas5P",
-    "RosenbrockInterpolation",
-    "RosenbrockTableau",
-    "WState",
-    "rosenbrock_stats",
-]
+from ._solver import *  # noqa: F403 - the names of `pendax._solver.__all__`
+from ._solver import __all__ as __all__
