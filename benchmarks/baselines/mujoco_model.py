@@ -257,7 +257,7 @@ def spec_agreement(n: int = 10, B: int = 100, seed: int = 0) -> float:
     err = 0.0
     for k in range(B):
         acc = []
-        for m, d in zip(models, datas):
+        for m, d in zip(models, datas, strict=True):
             d.qpos[:], d.qvel[:] = q[k], qd[k]
             mujoco.mj_forward(m, d)
             acc.append(d.qacc.copy())
