@@ -22,7 +22,7 @@ NS = (10, 30, 100, 300, 1000)
 NS_QUICK = (10, 30)
 DENSE_MAX = 300  # the dense forward dynamics beyond this is minutes of benchmark for nothing
 DENSE_JAC_MAX = 100  # its RHS Jacobian: 0.16 s a call at n = 100 (~4 s at 300)
-SWING_MAX = 1000  # 25 s swing-ups up to here (n = 1000: minutes); beyond, SWING_SHORT s
+SWING_MAX = 300  # 25 s swing-ups up to here; n = 1000 runs SWING_SHORT s (≈ 0.7 s a step there)
 SWING_SHORT = 0.5
 
 
