@@ -21,6 +21,7 @@ MODULES = {
     "tuning": "bench_tuning",
     "scaling": "bench_scaling",
     "platform": "bench_platform",
+    "solvers": "bench_solvers",
 }
 
 

@@ -294,7 +294,9 @@ def _cell(s: str) -> str:
     return str(s).replace("|", "\\|").replace("\n", " ")
 
 
-ORDER = ("platform", "nominal", "uncertain", "sweep", "kernel", "scaling", "tuning", "singular")
+ORDER = (
+    "platform", "nominal", "uncertain", "sweep", "kernel", "scaling", "solvers", "tuning", "singular",
+)  # fmt: skip
 TITLES = {
     "platform": "Platform: is this jaxlib one of the slow releases? (elementwise kernels vs cho_solve)",
     "nominal": "Nominal closed loop, case (i), rtol 1e-7 / atol 1e-9",
@@ -304,6 +306,7 @@ TITLES = {
     "singular": "The A = 0 guard: V(t) fidelity and constraint residual against guard, delta, tolerances",
     "tuning": "Gradients through the stiff solves (tuning)",
     "scaling": "Scaling in the number of bodies n",
+    "solvers": "Solver work-precision at equal error (rtol 1e-3 … 1e-10)",
 }
 
 

@@ -71,3 +71,63 @@ def test_readme_table_regeneration(tmp_path):
     txt = md.read_text()
     assert "old" not in txt and txt.startswith("intro") and txt.rstrip().endswith("outro")
     assert "40.0×" in txt and "**met**" in txt
+
+
+def test_solvers_stiff_problems_rhs_and_jacobians():
+    """The stiff set's JAX and NumPy right-hand sides agree, and the hand-written NumPy
+    Jacobians match central differences and `jax.jacfwd`."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    import pendax  # noqa: F401  (float64)
+    from benchmarks import stiff_problems as sp
+
+    rng = np.random.default_rng(0)
+    for P in sp.stiff_set(bruss_n=8, mus=(1e1, 1e6)):
+        y = P.y0 * (1 + 0.1 * rng.standard_normal(P.y0.shape)) + 1e-3 * rng.random(P.y0.shape)
+        f_np = P.numpy_rhs(0.0, y)
+        f_jax = np.asarray(P.jax_rhs(0.0, jnp.asarray(y), jnp.asarray(P.p)))
+        np.testing.assert_allclose(f_jax, f_np, rtol=1e-13, atol=1e-300, err_msg=P.name)
+        J = P.numpy_jac(0.0, y)
+        J_ad = np.asarray(jax.jacfwd(lambda z, P=P: P.jax_rhs(0.0, z, P.p))(jnp.asarray(y)))
+        scale = np.abs(J).max()
+        np.testing.assert_allclose(J, J_ad, rtol=1e-12, atol=1e-12 * scale, err_msg=P.name)
+        h = 1e-6 * np.maximum(np.abs(y), 1e-3)
+        J_fd = np.stack(
+            [(P.numpy_rhs(0.0, y + hi * e) - P.numpy_rhs(0.0, y - hi * e)) / (2 * hi)
+             for hi, e in zip(h, np.eye(len(y)), strict=True)], axis=1,
+        )  # fmt: skip
+        np.testing.assert_allclose(J, J_fd, rtol=1e-5, atol=1e-6 * scale, err_msg=P.name)
+    assert P.error(P.y0[None], P.y0[None], 1e-6) == 0.0
+
+
+def test_solvers_work_precision_tiny(tmp_path):
+    """The work-precision machinery on HIRES at two tolerances: every solver gives a point,
+    errors fall with rtol, pendax's counts are exact, diffrax's are counted, and the records
+    compare at equal error; plus the equal-error interpolation on a made-up curve."""
+    import pendax  # noqa: F401  (float64)
+    from benchmarks import _harness as H
+    from benchmarks import bench_solvers as bs
+    from benchmarks import stiff_problems as sp
+
+    front = bs._frontier([dict(success=True, error=e, time_s=t) for e, t in
+                          [(1e-2, 1.0), (1e-4, 4.0), (1e-3, 5.0)]])  # fmt: skip
+    assert front == [(1e-4, 4.0), (1e-2, 1.0)]
+    assert abs(bs._time_at(front, 1e-3) - 2.0) < 1e-12 and bs._time_at(front, 1e-5) is None
+    assert bs._time_at(front, 1.0) == 1.0
+
+    recs = bs.run(True, cases=[bs._stiff_case(sp.hires())], rtols=(1e-4, 1e-7), out_dir=tmp_path)
+    for r in recs:
+        assert not [k for k in H.REQUIRED_KEYS if k not in r], r["figure"]
+    kv = next(r for r in recs if r["figure"] == "HIRES: best pendax vs Kvaerno5 at equal error")
+    curves = kv["curves"]
+    assert {"Rodas5P", "ROS34PW2", "Kvaerno5", "SciPy Radau", "SciPy BDF"} <= set(curves)
+    for label, pts in curves.items():
+        assert len(pts) == 2 and all(p["success"] for p in pts), (label, pts)
+        assert pts[1]["error"] < pts[0]["error"], label
+        assert all(p["evals"] > 0 for p in pts), label
+    rodas = curves["Rodas5P"][0]
+    assert rodas["rhs"] == 8 * rodas["steps"] and rodas["jac"] == rodas["steps"]
+    assert kv["ratio"] is not None and kv["comparisons"]
+    assert (tmp_path / "solvers_hires.png").stat().st_size > 10_000
