@@ -257,6 +257,36 @@ def test_gradient_vs_finite_differences():
     np.testing.assert_allclose(g_y[0], fd, rtol=1e-5)
 
 
+def test_stage_solve_derivative_is_implicit():
+    """A stage solve x = W⁻¹r is differentiated as dx = W⁻¹(dr - dW x) on W's factors, not
+    through the LU (jaxlib 0.12's CPU triangular solves of a matrix made a gradient of the
+    coupled tuning objective 60x its forward run); forward and reverse mode agree with
+    `jnp.linalg.solve`, and a NaN cotangent propagates as NaN instead of raising."""
+    rng = np.random.default_rng(0)
+    w = jnp.asarray(np.eye(6) * 3 + rng.normal(size=(6, 6)))
+    r, dw, dr = (jnp.asarray(rng.normal(size=s)) for s in ((6,), (6, 6), (6,)))
+
+    def step_solve(w, r):
+        return Rodas5P()._solver_for(w, r)(r)
+
+    def reference(w, r):
+        return jnp.linalg.solve(w, r)
+
+    x, dx = jax.jvp(step_solve, (w, r), (dw, dr))
+    x_ref, dx_ref = jax.jvp(reference, (w, r), (dw, dr))
+    np.testing.assert_allclose(x, x_ref, rtol=1e-13)
+    np.testing.assert_allclose(dx, dx_ref, rtol=1e-12)
+    gw, gr = jax.grad(lambda w, r: step_solve(w, r) @ dr, argnums=(0, 1))(w, r)
+    gw_ref, gr_ref = jax.grad(lambda w, r: reference(w, r) @ dr, argnums=(0, 1))(w, r)
+    np.testing.assert_allclose(gw, gw_ref, rtol=1e-12)
+    np.testing.assert_allclose(gr, gr_ref, rtol=1e-12)
+    jaxpr = str(jax.make_jaxpr(lambda w, r: jax.jvp(step_solve, (w, r), (dw, dr)))(w, r))
+    # one factorisation, not differentiated (its JVP would solve with matrix right sides)
+    assert jaxpr.count("= lu ") == 1 and "f64[6,6] = triangular_solve" not in jaxpr
+    g_nan = jax.grad(lambda r: step_solve(w, r) @ jnp.full(6, jnp.nan))(r)
+    assert np.isnan(np.asarray(g_nan)).all()
+
+
 def test_max_steps_no_throw():
     sol = _solve(Rodas5P(), _rober, jnp.array([1.0, 0.0, 0.0]), 1e5, rtol=1e-8, atol=1e-12,
                  args=_ROBER_ARGS, max_steps=5, throw=False)  # fmt: skip

@@ -20,11 +20,13 @@ stage systems are factorised in float32 (LAPACK has no float16).
 """
 
 import dataclasses
+import functools
 import warnings
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import diffrax
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import jax.tree_util as jtu
@@ -345,6 +347,21 @@ class RosenbrockInterpolation(diffrax.AbstractLocalInterpolation):
         return jtu.tree_map(_eval, self.y0, self.y1, self.k)
 
 
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def _implicit_solve(compute, w, r, factors):
+    """`x = W⁻¹ r` by `compute(factors, r)` (`factors`: W's factorisation), differentiated
+    implicitly, `dx = W⁻¹(dr - dW x)`, so no derivative of the factorisation is taken."""
+    return compute(factors, r)
+
+
+@_implicit_solve.defjvp
+def _implicit_solve_jvp(compute, primals, tangents):
+    w, r, factors = primals
+    dw, dr, _ = tangents
+    x = compute(factors, r)
+    return x, compute(factors, dr - dw @ x)
+
+
 class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
     r"""Generic linearly-implicit Rosenbrock method with an exact Jacobian.
 
@@ -396,15 +413,20 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
         lin_dtype = _linsolve_dtype(dtype)
         if lin_dtype != dtype:
             w, x0 = w.astype(lin_dtype), x0.astype(lin_dtype)
-        # The operator's vector structure is the state's own (inside a `shard_map`ped sweep it
-        # carries the mesh's sharding, which `MatrixLinearOperator` lacks, and `lx.linear_solve`
-        # would reject); `init` factorises once per step, `compute` solves each stage, and JAX
-        # differentiates both directly.
-        operator = lx.PyTreeLinearOperator(w, jax.eval_shape(lambda: x0))
-        lin_state = self.linear_solver.init(operator, options={})
+        # `init` factorises once per step and `compute` solves each stage. The factorisation is
+        # not differentiated: a derivative of a stage solve is the implicit rule
+        # dx = W⁻¹(dr - dW x) on the same factors (`_implicit_solve`), since differentiating
+        # the LU itself takes matrix triangular solves, 40-100x a step on CPU (jaxlib 0.12).
+        w_fixed = jax.lax.stop_gradient(w)
+        operator = lx.PyTreeLinearOperator(w_fixed, jax.eval_shape(lambda: x0))
+        dyn, static = eqx.partition(self.linear_solver.init(operator, options={}), eqx.is_array)
+
+        def compute(factors, r):
+            state = eqx.combine(factors, static)
+            return self.linear_solver.compute(state, r, {})[0]
 
         def solve(r):
-            return self.linear_solver.compute(lin_state, r.astype(lin_dtype), {})[0].astype(dtype)
+            return _implicit_solve(compute, w, r.astype(lin_dtype), dyn).astype(dtype)
 
         return solve
 
@@ -521,7 +543,7 @@ def rosenbrock_stats(solver: AbstractRosenbrock, sol: diffrax.Solution) -> dict[
     evaluations (`s = solver.tableau.num_stages`: 8 for Rodas5P, 6 for Rodas4), one Jacobian
     (a `jax.jacfwd` with `n` tangents and a JVP in t for ∂f/∂t) and one LU factorisation, so
     all counts follow from `sol.stats`. A W-method (`ROS34PW2`) reuses Jacobians: its
-    Jacobian count is read from the solver state, so solve with
+    Jacobian count (and with it the RHS count) is read from the solver state, so solve with
     `diffrax.SaveAt(..., solver_state=True)` (see `AbstractWMethod.work_stats`). Not
     counted: the two `solver.func` calls diffrax makes to pick the initial step when
     `dt0=None`.
