@@ -264,8 +264,10 @@ def test_w_refresh_on_rejection_and_counts():
     st = rosenbrock_stats(solver, sol)
     true = _Counting.count[0]
     assert int(st["lu_factorisations"]) == int(st["steps"]) == int(sol.stats["num_steps"])
-    assert int(st["rhs_evaluations"]) == 4 * int(st["steps"]) + 1
     assert 1 < int(st["jacobian_evaluations"]) <= true <= int(st["jacobian_evaluations_max"])
+    # s = 4 per step, f0 of init, and the primal of each Jacobian's JVP in t
+    rhs_true = 4 * int(st["steps"]) + 1 + true
+    assert int(st["rhs_evaluations"]) <= rhs_true <= int(st["rhs_evaluations_max"])
     assert int(st["jacobian_evaluations"]) < int(st["steps_accepted"]) // 2  # reuse happened
     # Constant steps, nothing rejected: the count in the state is exact.
     _Counting.count[0] = 0
@@ -274,12 +276,15 @@ def test_w_refresh_on_rejection_and_counts():
         jnp.array([0.5, 0.0]), saveat=diffrax.SaveAt(t1=True, solver_state=True),
     )  # fmt: skip
     jax.effects_barrier()
-    assert int(rosenbrock_stats(solver, sol)["jacobian_evaluations"]) == _Counting.count[0] == 5
-    # Without the solver state the count is unknown, not guessed.
+    st = rosenbrock_stats(solver, sol)
+    assert int(st["jacobian_evaluations"]) == _Counting.count[0] == 5
+    assert int(st["rhs_evaluations"]) == 4 * 20 + 1 + 5 == int(st["rhs_evaluations_max"])
+    # Without the solver state the counts are unknown, not guessed.
     sol = diffrax.diffeqsolve(
         diffrax.ODETerm(_cycle), ROS34PW2(), 0.0, 1.0, 0.05, jnp.array([0.5, 0.0])
     )
-    assert rosenbrock_stats(ROS34PW2(), sol)["jacobian_evaluations"] is None
+    st = rosenbrock_stats(ROS34PW2(), sol)
+    assert st["jacobian_evaluations"] is None and st["rhs_evaluations"] is None
 
 
 def test_w_robertson():

@@ -200,26 +200,31 @@ class AbstractWMethod(AbstractRosenbrock):
     def work_stats(self, sol: diffrax.Solution) -> dict[str, Any]:
         """Work counters (see `rosenbrock_stats`).
 
-        `lu_factorisations` = `steps` (each attempted step refactorises W); `rhs_evaluations` =
-        `s` per attempted step + 1 (f0 in `init`); `jacobian_evaluations` = the count in the
-        final solver state: the one in `init` plus the refreshes of the steps diffrax kept. A
-        rejected step may have refreshed too, but diffrax discards its solver state, so that
-        evaluation is not seen: `jacobian_evaluations_max` adds `steps_rejected` as the upper
-        bound. Both are `None` unless the solve saved its solver state
-        (`diffrax.SaveAt(..., solver_state=True)`).
+        `lu_factorisations` = `steps` (each attempted step refactorises W);
+        `jacobian_evaluations` = the count in the final solver state: the one in `init` plus
+        the refreshes of the steps diffrax kept. A rejected step may have refreshed too, but
+        diffrax discards its solver state, so that evaluation is not seen:
+        `jacobian_evaluations_max` adds `steps_rejected` as the upper bound.
+        `rhs_evaluations` = `s` per attempted step + 1 (f0 in `init`) + one per Jacobian (the
+        primal of the JVP in t, which `f0` cannot replace; jacfwd's primal is the same point
+        and is merged with it), with `rhs_evaluations_max` likewise. All four are `None` unless
+        the solve saved its solver state (`diffrax.SaveAt(..., solver_state=True)`).
         """
         stats = sol.stats
         steps = stats["num_steps"]
         rejected = stats["num_rejected_steps"]
         state = sol.solver_state
         jac = None if state is None else state.num_jacobians
+        jac_max = None if jac is None else jac + rejected
+        rhs = self.tableau.num_stages * steps + 1
         return dict(
             steps=steps,
             steps_accepted=stats["num_accepted_steps"],
             steps_rejected=rejected,
-            rhs_evaluations=self.tableau.num_stages * steps + 1,
+            rhs_evaluations=None if jac is None else rhs + jac,
+            rhs_evaluations_max=None if jac is None else rhs + jac_max,
             jacobian_evaluations=jac,
-            jacobian_evaluations_max=None if jac is None else jac + rejected,
+            jacobian_evaluations_max=jac_max,
             lu_factorisations=steps,
         )
 
