@@ -96,13 +96,13 @@ def versions() -> dict:
         out["pendax"] = f"{out['pendax']} ({rev})" if rev else out["pendax"]
     except Exception:  # noqa: BLE001
         pass
-    try:
-        importlib.import_module("scikits.odes")
+    try:  # SUNDIALS CVODE binding of the CVODE baselines
+        importlib.import_module("sksundae")
         from importlib.metadata import version
 
-        out["scikits.odes"] = version("scikits.odes")
+        out["scikit-sundae"] = version("scikit-sundae")
     except Exception:  # noqa: BLE001
-        out["scikits.odes"] = None
+        out["scikit-sundae"] = None
     return out
 
 

@@ -239,16 +239,11 @@ def run(quick: bool) -> list[dict]:
             _baseline_record(B, f"SciPy {method}", r, walls, pr, tpx, quick, t1, base_times)
         )
 
-    # --- CVODE (scikits.odes), max order 5 (default) and 2
-    try:
-        from scikits.odes import ode  # noqa: F401
+    # --- CVODE (scikit-sundae), max order 5 (default) and 2
+    from .baselines import cvode_baseline as cb
 
-        from .baselines import cvode_baseline as cb
-
-        have_cvode = True
-    except Exception as exc:  # noqa: BLE001
-        have_cvode, why = False, f"{type(exc).__name__}: {exc}"
-    if have_cvode:
+    why = cb.cvode_available()
+    if why is None:
         for q in (5, 2):
             walls, r = [], None
             for _ in range(1 if quick else 3):
@@ -285,8 +280,8 @@ def run(quick: bool) -> list[dict]:
             baseline="SciPy BDF",
             baseline_value=bdf,
             ratio=None if bdf is None else bdf / tpx,
-            goal="≥ 20×",
-            goal_met=None if bdf is None else bdf / tpx >= 20,
+            goal="≥ 50×",
+            goal_met=None if bdf is None else bdf / tpx >= 50,
             quick=quick,
             headline=True,
             details="" if bdf is not None else "BDF did not produce a valid (agreeing) time",

@@ -124,12 +124,10 @@ NUMPY_SOLVERS_QUICK = ("SciPy Radau", "SciPy BDF", "CVODE")
 
 
 def _cvode_available() -> str | None:
-    """None if scikits.odes imports, else why not."""
-    try:
-        from scikits.odes import ode  # noqa: F401
-    except Exception as exc:  # noqa: BLE001
-        return f"{type(exc).__name__}: {exc}"
-    return None
+    """None if scikit-sundae's CVODE imports, else why not."""
+    from .baselines.cvode_baseline import cvode_available
+
+    return cvode_available()
 
 
 # ------------------------------------------------------------------------------ problems
@@ -309,35 +307,15 @@ def _run_stiff_numpy(P: sp.StiffProblem, label: str, rtol, atol, cap) -> dict:
 
 def _cvode_stiff(P: sp.StiffProblem, rtol, atol, cap) -> dict:
     """CVODE (BDF, Newton, dense, analytic Jacobian) as in `baselines/cvode_baseline.py`."""
-    from scikits.odes import ode
+    from .baselines import cvode_baseline as cb
 
-    calls = {"jac": 0}
-    t0 = time.perf_counter()
-    stopped = []
-
-    def rhs(t, y, ydot):
-        if time.perf_counter() - t0 > cap:
-            stopped.append(t)
-            return -1
-        ydot[:] = P.numpy_rhs(t, y)
-        return 0
-
-    def jacfn(t, y, fy, J):
-        calls["jac"] += 1
-        J[:, :] = P.numpy_jac(t, y)
-        return 0
-
-    solver = ode("cvode", rhs, old_api=False, rtol=rtol, atol=atol, order=5, lmm_type="BDF",
-                 nonlinsolver="newton", linsolver="dense", jacfn=jacfn, max_steps=10**7)  # fmt: skip
     ts = P.output_times
-    r = solver.solve(np.concatenate([[0.0], ts]), P.y0.astype(float))
-    wall = time.perf_counter() - t0
-    info = solver.get_info()
-    out = np.asarray(r.values.y)[1:]
-    ok = r.flag >= 0 and len(out) == len(ts)
-    msg = f"wall-clock cap {cap:.0f} s reached" if stopped else str(r.message)
-    return dict(out=out, success=bool(ok), message=msg, wall=wall, steps=int(info["NumSteps"]),
-                nfev=int(info["NumRhsEvals"]), njev=calls["jac"])  # fmt: skip
+    r = cb.integrate(P.numpy_rhs, P.y0, np.concatenate([[0.0], ts]), rtol, atol, max_order=5,
+                     max_wall=cap, jac=P.numpy_jac)  # fmt: skip
+    out = r["y_out"][1:]
+    ok = r["success"] and len(out) == len(ts)
+    return dict(out=out, success=bool(ok), message=r["message"], wall=r["wall"],
+                steps=r["n_steps"], nfev=r["nfev"], njev=r["njev"])  # fmt: skip
 
 
 # ------------------------------------------------------------------------------ JAX runs
@@ -817,7 +795,7 @@ def run(quick: bool, cases: list[Case] | None = None, rtols=None, out_dir: Path 
     recs += _summary_records(recs, quick)
     notes = [_kencarp_verychord_check()]
     if why_no_cvode is not None:
-        notes.append(f"CVODE not run: scikits.odes not importable ({why_no_cvode}); "
+        notes.append(f"CVODE not run: scikit-sundae (sksundae) not importable ({why_no_cvode}); "
                      "benchmarks/setup_baselines.sh installs it")  # fmt: skip
     recs.append(record(NAME, "solver notes", None, "", quick=quick, details="; ".join(notes)))
     return recs

@@ -88,11 +88,10 @@ def run(quick: bool) -> list[dict]:
             ),
         )
     ]
-    try:
-        from scikits.odes import ode  # noqa: F401
+    from .baselines import cvode_baseline as cb
 
-        from .baselines import cvode_baseline as cb
-
+    why = cb.cvode_available()
+    if why is None:
         runs.append(
             (
                 "CVODE BDF q≤2",
@@ -101,7 +100,7 @@ def run(quick: bool) -> list[dict]:
                 ),
             )
         )
-    except Exception as exc:  # noqa: BLE001
+    else:
         recs.append(
             record(
                 B,
@@ -110,7 +109,7 @@ def run(quick: bool) -> list[dict]:
                 "s",
                 quick=quick,
                 success=False,
-                details=f"not installed ({type(exc).__name__}: {exc})",
+                details=f"not installed ({why}); run benchmarks/setup_baselines.sh",
             )
         )
     for label, fn in runs:
@@ -191,8 +190,8 @@ def run(quick: bool) -> list[dict]:
             baseline="SciPy BDF",
             baseline_value=None if bdf is None else bdf[0],
             ratio=None if bdf is None else bdf[0] / tpx,
-            goal="≥ 10×",
-            goal_met=None if bdf is None else bdf[0] / tpx >= 10,
+            goal="≥ 30×",
+            goal_met=None if bdf is None else bdf[0] / tpx >= 30,
             quick=quick,
             headline=True,
             details="" if bdf else "no valid BDF time",

@@ -3,52 +3,40 @@
 #   bash benchmarks/setup_baselines.sh [PYTHON_OR_VENV]
 # $1 may be a venv directory (its bin/python is used) or a python executable;
 # default: the current `python3`.
-#  - apt: libsundials-dev (Debian bookworm ships SUNDIALS 6.4), build tools
-#  - pip: numpy, scipy, mujoco, and scikits-odes 2.7.0 built from source against
-#    the system SUNDIALS (6.4 here; scikits-odes 3.x was not tried: it expects a
-#    newer SUNDIALS than Debian bookworm ships).
+#  - pip: numpy, scipy, mujoco, and scikit-sundae 1.2.0 (import name `sksundae`), the
+#    SUNDIALS CVODE binding: binary wheels that bundle SUNDIALS (7.9), so no system
+#    SUNDIALS, compiler or apt packages are needed (Python 3.11-3.15).
 set -euo pipefail
 
 PY=${1:-python3}
 if [ -d "$PY" ]; then PY="$PY/bin/python"; fi
-"$PY" -c 'import sys; assert sys.version_info >= (3, 10)' 
-
-SUDO=""
-if [ "$(id -u)" -ne 0 ]; then SUDO="sudo"; fi
-
-need_apt=0
-dpkg -s libsundials-dev >/dev/null 2>&1 || need_apt=1
-command -v gcc >/dev/null 2>&1 || need_apt=1
-if [ "$need_apt" -eq 1 ]; then
-  $SUDO apt-get update -qq
-  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq --no-install-recommends \
-    libsundials-dev build-essential pkg-config
-fi
+"$PY" -c 'import sys; assert sys.version_info >= (3, 10)'
 
 "$PY" -m pip install -q "numpy>=1.26" "scipy>=1.11" "mujoco>=3.3"
 
-if ! "$PY" -c 'from scikits.odes import ode' >/dev/null 2>&1; then
-  # Builds from the sdist against /usr/include/sundials (about 1-2 minutes). It cannot build on
-  # Python >= 3.12 (its setup needs numpy.distutils, gone with NumPy 2 / Python 3.12), and
-  # scikits-odes 3.x needs a newer SUNDIALS than Debian bookworm's 6.4: there the CVODE
+if ! "$PY" -c 'import sksundae.cvode' >/dev/null 2>&1; then
+  # A wheel, no build step. Where none exists for this Python/platform the CVODE
   # baselines are recorded as "not installed" and the others run.
-  SUNDIALS_INST=/usr "$PY" -m pip install -q "scikits-odes==2.7.0" \
-    || echo "setup_baselines: scikits-odes (CVODE) could not be built for $("$PY" --version);" \
+  "$PY" -m pip install -q --only-binary=:all: "scikit-sundae==1.2.0" \
+    || echo "setup_baselines: scikit-sundae (CVODE) could not be installed for $("$PY" --version);" \
             "the CVODE baselines will be skipped" >&2
 fi
 
 "$PY" - <<'PY'
+import math
+
 import mujoco, scipy, numpy
 try:
-    from scikits.odes import ode
+    import sksundae
+    from sksundae.cvode import CVODE
 except ImportError:
     cvode = "CVODE not available"
 else:
-    def f(t, y, yd):
-        yd[0] = -y[0]
-    r = ode("cvode", f, old_api=False, rtol=1e-8, atol=1e-10).solve([0.0, 1.0], [1.0])
-    assert r.flag == 0 and abs(r.values.y[-1, 0] - 0.36787944117144233) < 1e-6, r
-    cvode = "scikits.odes CVODE OK"
+    def f(t, y, yp):
+        yp[0] = -y[0]
+    r = CVODE(f, rtol=1e-8, atol=1e-10).solve([0.0, 0.5, 1.0], [1.0])
+    assert r.success and abs(r.y[-1, 0] - math.exp(-1.0)) < 1e-6, r
+    cvode = f"scikit-sundae {sksundae.__version__} CVODE OK"
 print(f"baselines ready: numpy {numpy.__version__}, scipy {scipy.__version__}, "
       f"mujoco {mujoco.__version__}, {cvode}")
 PY

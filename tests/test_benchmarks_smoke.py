@@ -131,3 +131,18 @@ def test_solvers_work_precision_tiny(tmp_path):
     assert rodas["rhs"] == 8 * rodas["steps"] and rodas["jac"] == rodas["steps"]
     assert kv["ratio"] is not None and kv["comparisons"]
     assert (tmp_path / "solvers_hires.png").stat().st_size > 10_000
+
+
+def test_cvode_baseline_nominal_short():
+    """scikit-sundae's CVODE on case (i) for 0.5 s: finishes, counts sanely, V = V0 e^{-t}."""
+    pytest.importorskip("sksundae")
+    from benchmarks.baselines import cvode_baseline as cb
+
+    r = cb.solve_nominal("i", t_end=0.5, max_order=2)
+    assert r["success"], r["message"]
+    assert r["t"][-1] == pytest.approx(0.5) and r["t_reached"] == pytest.approx(0.5)
+    assert 0 < r["n_steps"] < 10_000 and r["nfev"] >= r["n_steps"]
+    assert 1 <= r["njev"] <= r["nlu"] <= r["n_steps"], (r["njev"], r["nlu"])
+    assert r["nfev_total"] >= r["nfev"] and 1 <= r["last_order"] <= 2
+    assert r["n_err_test_fails"] >= 0 and r["last_step"] > 0
+    assert r["V_dev_rel"] < 1e-3, r["V_dev_rel"]  # max |V / (V0 e^{-t}) - 1|

@@ -182,12 +182,12 @@ def check_lyapunov_run():
 
 def check_cvode():
     t0 = time.perf_counter()
-    try:
-        from scikits.odes import ode  # noqa: F401
-    except ImportError:
-        record("CVODE (q2) 2 s: V = V0e^{-t}", None, "scikits-odes not installed", t0)
+    from .cvode_baseline import cvode_available, solve_nominal
+
+    why = cvode_available()
+    if why is not None:
+        record("CVODE (q2) 2 s: V = V0e^{-t}", None, f"scikit-sundae not installed ({why})", t0)
         return
-    from .cvode_baseline import solve_nominal
 
     r = solve_nominal("i", t_end=2.0, max_order=2)
     record(
