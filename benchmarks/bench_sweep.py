@@ -23,8 +23,12 @@ NAME = "sweep"
 
 
 def _pendax_rate(px, case, model, chunk, samples, t1):
+    import jax
+
     kw = dict(t1=t1, chunk_size=chunk)
-    px.sweep(case.p, case.controller, case.smc, case.theta0, model, chunk, seed=1, **kw)  # compile
+    # compile on every device the timed run uses (a sweep of `chunk` samples fills only one)
+    warm = chunk * max(1, min(jax.local_device_count(), -(-samples // chunk)))
+    px.sweep(case.p, case.controller, case.smc, case.theta0, model, warm, seed=1, **kw)
     t0 = time.perf_counter()
     r = px.sweep(case.p, case.controller, case.smc, case.theta0, model, samples, seed=2, **kw)
     wall = time.perf_counter() - t0
