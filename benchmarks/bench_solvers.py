@@ -396,14 +396,8 @@ def _run_jax(js: JaxSolver, case: Case, rtols, fns: dict, ref, quick: bool) -> l
 
     fn = _compiled(fns, js, case)
     ts = jnp.asarray(case.ts)
-    points, fails, stop = [], 0, None
-    for rtol in rtols:
-        atol = case.atol(rtol)
-        pt = dict(rtol=rtol, atol=atol)
-        points.append(pt)
-        if stop:
-            pt.update(success=False, skipped=True, message=stop)
-            continue
+
+    def run(pt, rtol, atol):
         a = (case.y0, case.t1, ts, case.args, rtol, atol)
         cold = id(fn) not in fns["warm"]
         t0 = time.perf_counter()
@@ -423,15 +417,9 @@ def _run_jax(js: JaxSolver, case: Case, rtols, fns: dict, ref, quick: bool) -> l
             pt["time_to_fail_s"] = first
         if cold and walls:
             pt["compile_s"] = max(first - median(walls), 0.0)
-        out = np.asarray(ys)
-        err = case.error(out, ref, rtol) if ok else float("inf")
-        if ok and math.isfinite(err):
-            pt.update(success=True, error=err, **case.metrics(out, ref))
-            fails = 0
-        else:
-            pt.update(success=False, message=_result_message(result) if not ok else "non-finite")
-            fails += 1
-        stop = _stop_reason(pt, fails, quick)
+        return (np.asarray(ys), None) if ok else (None, _result_message(result))
+
+    points = _tolerance_walk(case, rtols, ref, quick, run)
     if js.group == "diffrax":
         _count_diffrax(js, case, points, fns)
     for pt in points:
@@ -494,7 +482,10 @@ def _stop_reason(pt: dict, fails: int, quick: bool) -> str | None:
     return None
 
 
-def _run_numpy(label: str, case: Case, rtols, ref, quick: bool) -> list[dict]:
+def _tolerance_walk(case: Case, rtols, ref, quick: bool, run: Callable) -> list[dict]:
+    """The points of one solver on one case, loosest tolerance first. `run(pt, rtol, atol)`
+    times the solve into `pt` and returns `(out, None)`, or `(None, why)` if it failed; the
+    error against `ref` and the metrics follow here, and `_stop_reason` ends the walk."""
     points, fails, stop = [], 0, None
     for rtol in rtols:
         atol = case.atol(rtol)
@@ -503,6 +494,20 @@ def _run_numpy(label: str, case: Case, rtols, ref, quick: bool) -> list[dict]:
         if stop:
             pt.update(success=False, skipped=True, message=stop)
             continue
+        out, why = run(pt, rtol, atol)
+        err = case.error(out, ref, rtol) if out is not None else float("inf")
+        if out is not None and math.isfinite(err):
+            pt.update(success=True, error=err, **case.metrics(out, ref))
+            fails = 0
+        else:
+            pt.update(success=False, message=why if out is None else "non-finite")
+            fails += 1
+        stop = _stop_reason(pt, fails, quick)
+    return points
+
+
+def _run_numpy(label: str, case: Case, rtols, ref, quick: bool) -> list[dict]:
+    def run(pt, rtol, atol):
         walls = []
         for _ in range(1 if quick else 3):
             r = case.run_numpy(label, rtol, atol, _cap(quick))
@@ -511,15 +516,9 @@ def _run_numpy(label: str, case: Case, rtols, ref, quick: bool) -> list[dict]:
                 break
         pt.update(time_s=median(walls), repeats=len(walls), steps=r["steps"], rhs=r["nfev"],
                   jac=r["njev"], evals=(r["nfev"] or 0) + (r["njev"] or 0))  # fmt: skip
-        err = case.error(r["out"], ref, rtol) if r["success"] else float("inf")
-        if r["success"] and math.isfinite(err):
-            pt.update(success=True, error=err, **case.metrics(r["out"], ref))
-            fails = 0
-        else:
-            pt.update(success=False, message=r["message"] if not r["success"] else "non-finite")
-            fails += 1
-        stop = _stop_reason(pt, fails, quick)
-    return points
+        return (r["out"], None) if r["success"] else (None, r["message"])
+
+    return _tolerance_walk(case, rtols, ref, quick, run)
 
 
 # ------------------------------------------------------------------------------ references
