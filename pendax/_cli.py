@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import math
 import os
 import sys
 import time
@@ -288,17 +287,18 @@ def _sweep(args) -> int:
 
     import pendax as px
 
+    from ._distributed import sweep_plan
+
     log = _Log(args.quiet)
     lead = jax.process_index() == 0
     out = prepare_folder(args.out, args.force) if lead else Path(args.out)
     case = px.paper_case(args.case)
     model = px.paper_uncertainty(case.p.n, args.halfwidth)
-    devices = min(jax.local_device_count(), math.ceil(args.samples / args.chunk))
-    per_chunk = args.chunk * devices
-    n_chunks = math.ceil(args.samples / per_chunk)
+    lanes, devices, n_chunks = sweep_plan(args.samples, args.chunk, jax.local_device_count())
+    per_chunk = lanes * devices
     log(
         f"sweep: {args.samples} samples, case ({args.case}), density 7850 ± {args.halfwidth} "
-        f"kg/m^3, seed {args.seed}; {n_chunks} chunk(s) of {args.chunk} lanes on each of "
+        f"kg/m^3, seed {args.seed}; {n_chunks} chunk(s) of {lanes} lanes on each of "
         f"{devices} device(s), {jax.process_count()} process(es)"
     )
     log("sweep: nominal solve (dense output), then compiling the per-device program")
@@ -485,9 +485,10 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--t1", type=_positive, default=25.0, help="final time (s), default 25")
     w.add_argument("--halfwidth", type=_positive, default=150.0,
                    help="density uniform in 7850 ± this (kg/m^3), default 150")  # fmt: skip
-    w.add_argument("--chunk", type=_count, default=64,
-                   help="lanes of the per-device program (default 64); a sample's numbers "
-                   "depend on it, not on the device or process count")  # fmt: skip
+    w.add_argument("--chunk", type=_count, default=None,
+                   help="lanes of the per-device program (default: 64, or for fewer samples the "
+                   "power of two at or above --samples); a sample's numbers can depend on it "
+                   "(summary.json 'lanes' records it), never on the device or process count")  # fmt: skip
     w.add_argument("--no-figures", action="store_true", help="write no figures")
     w.add_argument("--distributed", choices=["off", "auto"], default="off",
                    help="auto: join a jax.distributed cluster detected from the environment "

@@ -7,7 +7,8 @@ all-gathered. The last chunk is padded by repetition, so every program has the s
 sample's result does not depend on the sample count, the chunk, the device count or the process
 it ran on. It does depend on the lane count of the program: XLA compiles a `vmap` of another
 width differently, and the stiff error dynamics amplify the round-off (measured: 5e-7 relative
-in max |e_a| between widths 2 and 3).
+in max |e_a| between widths 2 and 3). `sweep_plan` fixes the lane count from the settings and
+the sample count only, never from the devices.
 """
 
 from __future__ import annotations
@@ -21,7 +22,34 @@ import equinox as eqx
 import jax
 import numpy as np
 
-__all__ = ["device_map", "process_chunks", "gather_chunks", "chunk_indices"]
+__all__ = ["AUTO_LANES", "device_map", "process_chunks", "gather_chunks", "chunk_indices",
+           "sweep_plan"]  # fmt: skip
+
+AUTO_LANES = 64
+
+
+def sweep_plan(samples: int, chunk_size: int | None, device_count: int) -> tuple[int, int, int]:
+    """`(lanes, devices, chunks)` for `samples` items: `lanes` per device (`chunk_size` when
+    given; `None` sizes it to the work: `AUTO_LANES`, or the power of two at or above `samples`
+    for a smaller batch, so 8 samples run 8 lanes, not 64, and 5 to 8 samples share one
+    program), the devices the batch fills (at most `device_count`), and the chunks of
+    `lanes * devices` items. The lane count never depends on `device_count`."""
+    if not (isinstance(samples, int | np.integer) and samples > 0):
+        raise ValueError(f"samples: must be a positive integer, got {samples!r}.")
+    if chunk_size is None:
+        lanes = min(AUTO_LANES, 1 << (int(samples) - 1).bit_length())
+    elif (
+        isinstance(chunk_size, int | np.integer)
+        and not isinstance(chunk_size, bool)
+        and chunk_size > 0
+    ):
+        lanes = int(chunk_size)
+    else:
+        raise ValueError(
+            f"chunk_size: must be a positive integer or None (sized to the work), got {chunk_size!r}."
+        )
+    devices = max(1, min(int(device_count), math.ceil(samples / lanes)))
+    return lanes, devices, math.ceil(samples / (lanes * devices))
 
 
 @functools.lru_cache(maxsize=16)

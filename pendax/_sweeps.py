@@ -38,7 +38,7 @@ from jaxtyping import ArrayLike
 
 from ._closed_loop import TRACKING_STATS, NominalLoop, TrackingErrorLoop, solve_loop
 from ._control import LyapunovController, SlidingModeController
-from ._distributed import chunk_indices, device_map, gather_chunks, process_chunks
+from ._distributed import chunk_indices, device_map, gather_chunks, process_chunks, sweep_plan
 from ._pendulum import Pendulum
 from ._simulate import _check_controller, _check_tolerances, _state_vector
 from ._uncertainty import UncertaintyModel
@@ -205,6 +205,7 @@ class SweepStats:
     wall_time_s: float = 0.0
     devices: int = 0
     processes: int = 0
+    lanes: int = 0
     samples: int = 0
     succeeded: int = 0
     within_bounds: int = 0
@@ -221,7 +222,8 @@ class SweepStats:
     def of(cls, result: SweepResult) -> SweepStats:
         """The reductions of an in-memory result (its arrays taken as one chunk)."""
         r = result
-        stats = cls(r.bound_e, r.bound_edot, r.beta, r.eps, r.wall_time_s, r.devices, r.processes)
+        stats = cls(r.bound_e, r.bound_edot, r.beta, r.eps, r.wall_time_s, r.devices, r.processes,
+                    r.lanes)  # fmt: skip
         stats.add(SweepChunk(0, r.params, r.stats))
         return stats
 
@@ -289,6 +291,7 @@ class SweepStats:
             "samples_per_second": n / wall if wall > 0 else None,
             "devices": self.devices,
             "processes": self.processes,
+            "lanes": self.lanes,
         }
 
 
@@ -310,6 +313,7 @@ class SweepResult:
     wall_time_s: float
     devices: int
     processes: int
+    lanes: int = 0
 
     @property
     def samples(self) -> int:
@@ -382,7 +386,7 @@ def sweep_pendulums(
     atol: float = 1e-14,
     nominal_rtol: float = 1e-10,
     nominal_atol: float = 1e-12,
-    chunk_size: int = 64,
+    chunk_size: int | None = None,
     max_steps: int = 20_000,
     devices: list | None = None,
     progress: bool = False,
@@ -392,13 +396,16 @@ def sweep_pendulums(
     """Simulate the batch `actuals` (a `Pendulum` whose arrays have a leading sample axis)
     against the nominal system; the engine behind `sweep`.
 
-    Each chunk holds `chunk_size` samples *per device* (the last chunk is padded by repeating
-    its last sample), and every device runs the same compiled single-device program of
-    `chunk_size` lanes (`pendax._distributed.device_map`), so a sample's draws, flags, step
-    counts and numbers are bit-for-bit the same whatever the sample count and on 1 or many
-    devices and processes. They do depend on `chunk_size`, the lane count of the program
-    (XLA compiles another width apart; module docstring of `pendax._distributed`). A sweep
-    smaller than `chunk_size` × devices uses only as many devices as it fills. Under
+    Each chunk holds `lanes` samples *per device* (the last chunk is padded by repeating its
+    last sample), and every device runs the same compiled single-device program of `lanes`
+    lanes (`pendax._distributed.device_map`), so a sample's draws, flags, step counts and
+    numbers are bit-for-bit the same on 1 or many devices and processes, and whatever the
+    sample count at a given lane count. `lanes` is `chunk_size`; by default (`None`) 64, or the
+    power of two at or above `samples` for a smaller sweep (`pendax._distributed.sweep_plan`):
+    a sample's numbers can depend on the lane count at round-off amplified by the step control
+    (XLA compiles another width apart; module docstring of `pendax._distributed`), so pass
+    `chunk_size` to fix it across sample counts; the result's `lanes` records it. A sweep
+    smaller than `lanes` × devices uses only as many devices as it fills. Under
     `jax.distributed` each process runs every `process_count`-th chunk, and each round of
     chunks is all-gathered. Failures (`throw=False` per sample) are counted and reported with
     their parameters. `callback(done, total, elapsed_s)` follows this process's chunks.
@@ -437,45 +444,43 @@ def _run(p, controller, smc, theta0, samples, draw, sink=None, **kwargs):
                   beta=float(smc.beta), eps=float(smc.eps))  # fmt: skip
     if sink is None:
         parts = []
-        wall, nd = _sweep(p, controller, smc, theta0, samples, draw, parts.append, **kwargs)
+        wall, nd, lanes = _sweep(p, controller, smc, theta0, samples, draw, parts.append,
+                                 **kwargs)  # fmt: skip
         cat = lambda name: {k: np.concatenate([getattr(c, name)[k] for c in parts])
                             for k in getattr(parts[0], name)}  # fmt: skip
         return SweepResult(cat("params"), cat("stats"), **bounds, wall_time_s=wall, devices=nd,
-                           processes=jax.process_count())  # fmt: skip
+                           processes=jax.process_count(), lanes=lanes)  # fmt: skip
     stats = SweepStats(**bounds, processes=jax.process_count())
 
     def both(chunk):
         stats.add(chunk)
         sink(chunk)
 
-    stats.wall_time_s, stats.devices = _sweep(p, controller, smc, theta0, samples, draw, both,
-                                              **kwargs)  # fmt: skip
+    stats.wall_time_s, stats.devices, stats.lanes = _sweep(p, controller, smc, theta0, samples,
+                                                           draw, both, **kwargs)  # fmt: skip
     return stats
 
 
 def _sweep(
     p, controller, smc, theta0, samples: int, draw: Callable, sink: Callable, *, t1: float = 25.0,
     rtol: float = 1e-7, atol: float = 1e-14, nominal_rtol: float = 1e-10,
-    nominal_atol: float = 1e-12, chunk_size: int = 64, max_steps: int = 20_000,
+    nominal_atol: float = 1e-12, chunk_size: int | None = None, max_steps: int = 20_000,
     devices: list | None = None, progress: bool = False, callback: Callable | None = None,
-) -> tuple[float, int]:  # fmt: skip
+) -> tuple[float, int, int]:  # fmt: skip
     """The engine of `sweep` and `sweep_pendulums`: `draw(indices) -> (values, actuals)` gives
-    the samples of one chunk, `sink(SweepChunk)` takes its results; returns the wall time and
-    the device count."""
-    if not (isinstance(chunk_size, int | np.integer) and chunk_size > 0):
-        raise ValueError(f"chunk_size: must be a positive integer, got {chunk_size!r}.")
-    _check_tolerances(rtol, atol, t1)
+    the samples of one chunk, `sink(SweepChunk)` takes its results; returns the wall time, the
+    device count and the lane count."""
     devices = list(jax.local_devices() if devices is None else devices)
-    devices = devices[: max(1, math.ceil(samples / int(chunk_size)))]
-    nd = len(devices)
-    chunk = int(chunk_size) * nd
+    lanes, nd, n_chunks = sweep_plan(samples, chunk_size, len(devices))
+    _check_tolerances(rtol, atol, t1)
+    devices = devices[:nd]
+    chunk = lanes * nd
     theta0 = _state_vector("theta0", theta0, p.n)
     _check_controller(p, controller)
     theta_f = controller.V.theta_f
     theta_f = jnp.full(p.n, jnp.nan) if theta_f is None else jnp.broadcast_to(theta_f, (p.n,))
     t_start = time.perf_counter()
     nominal = solve_nominal_dense(p, controller, theta0, t1, nominal_rtol, nominal_atol)
-    n_chunks = int(math.ceil(samples / chunk))
     mine = process_chunks(n_chunks)
     pcount = jax.process_count()
     run = device_map(_TrackOne(float(t1), float(rtol), float(atol), int(max_steps)), tuple(devices))
@@ -507,7 +512,7 @@ def _sweep(
             sink(_chunk(c, chunk, samples, {k: v[q] for k, v in got.items()}, smc))
     if bar is not None:
         bar.close()
-    return time.perf_counter() - t_start, nd
+    return time.perf_counter() - t_start, nd, lanes
 
 
 def _chunk(c: int, chunk: int, samples: int, out: dict, smc) -> SweepChunk:

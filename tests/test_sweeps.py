@@ -229,8 +229,47 @@ def test_results_do_not_depend_on_devices_or_processes(tmp_path):
         np.testing.assert_array_equal(a[k], c[k], err_msg=k)
 
 
-def _cli_sweep(out, env):
-    cmd = [sys.executable, "-m", "pendax._cli", "sweep", "--samples", "80", "--seed", "3",
+def test_a_small_sweep_runs_as_many_lanes_as_it_needs(small, monkeypatch):
+    """By default the lane count follows the work (`sweep_plan`): 3 samples run one 4-lane
+    program, not 64 lanes, with the bits of an explicit `chunk_size=4`; an explicit
+    `chunk_size` is the lane count; the result and its summary record it."""
+    from pendax._distributed import sweep_plan
+
+    case, model = small
+    widths = []
+    real = _sweeps.device_map
+
+    def spy(fn, devices):
+        run = real(fn, devices)
+
+        def call(shared, batch):
+            widths.append(jax.tree_util.tree_leaves(batch)[0].shape[0])
+            return run(shared, batch)
+
+        return call
+
+    monkeypatch.setattr(_sweeps, "device_map", spy)
+    auto = _run(case, model, 3)
+    assert widths == [4] and auto.lanes == 4 and auto.summary()["lanes"] == 4
+    fixed = _run(case, model, 3, chunk_size=4)
+    for k in ("success", "within_bounds", *KEYS):
+        np.testing.assert_array_equal(auto.stats[k], fixed.stats[k], err_msg=k)
+    widths.clear()
+    assert _run(case, model, 3, chunk_size=6).lanes == 6 and widths == [6]
+    # (samples, chunk_size, device count) -> (lanes, devices, chunks)
+    plans = {(1, None, 1): (1, 1, 1), (5, None, 4): (8, 1, 1), (8, None, 1): (8, 1, 1),
+             (9, None, 2): (16, 1, 1), (64, None, 2): (64, 1, 1), (65, None, 2): (64, 2, 1),
+             (200, None, 2): (64, 2, 2), (7, 3, 2): (3, 2, 2), (7, 3, 8): (3, 3, 1)}  # fmt: skip
+    assert {k: sweep_plan(*k) for k in plans} == plans
+    for bad in (0, -1, True, 2.5, "8"):
+        with pytest.raises(ValueError, match="chunk_size"):
+            sweep_plan(8, bad, 1)
+    with pytest.raises(ValueError, match="samples"):
+        sweep_plan(0, None, 1)
+
+
+def _cli_sweep(out, env, samples=80):
+    cmd = [sys.executable, "-m", "pendax._cli", "sweep", "--samples", str(samples), "--seed", "3",
            "--case", "i", "--no-figures", "--quiet", "--out", str(out)]  # fmt: skip
     return subprocess.run(cmd, env={**os.environ, **env}, capture_output=True, text=True,
                           timeout=900)  # fmt: skip
@@ -246,11 +285,23 @@ def test_cli_sweep_does_not_depend_on_the_device_count_in_the_paper_setting(tmp_
     r2 = _cli_sweep(tmp_path / "two", {"XLA_FLAGS": "--xla_force_host_platform_device_count=2"})
     assert r2.returncode == 0, r2.stderr[-2000:]
     a, b = (np.load(tmp_path / d / "samples.npy") for d in ("one", "two"))
-    assert json.loads((tmp_path / "two" / "summary.json").read_text())["devices"] == 2
-    assert json.loads((tmp_path / "one" / "summary.json").read_text())["devices"] == 1
+    s1, s2 = (json.loads((tmp_path / d / "summary.json").read_text()) for d in ("one", "two"))
+    assert s2["devices"] == 2 and s1["devices"] == 1 and s1["lanes"] == s2["lanes"] == 64
     assert a.dtype == b.dtype and "steps" in a.dtype.names and len(a) == 80
     for k in a.dtype.names:
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    # 8 samples run 8 lanes, a program compiled apart: the same draws and verdicts, numbers up
+    # to the lane-count round-off the README states (seed 3: steps 10 %, max |e_a| 3e-3)
+    r3 = _cli_sweep(tmp_path / "eight", {}, samples=8)
+    assert r3.returncode == 0, r3.stderr[-2000:]
+    c = np.load(tmp_path / "eight" / "samples.npy")
+    assert json.loads((tmp_path / "eight" / "summary.json").read_text())["lanes"] == 8
+    params = [k for k in a.dtype.names if k.startswith("param_")]
+    assert params and c.dtype == a.dtype
+    for k in (*params, "success", "within_bounds"):
+        np.testing.assert_array_equal(c[k], a[k][:8], err_msg=k)
+    for k in KEYS:
+        np.testing.assert_allclose(c[k], a[k][:8], rtol=0.25 if k == "steps" else 2e-2, err_msg=k)
 
 
 def test_cli_sweep_runs_as_two_processes_from_the_command_line(tmp_path):
