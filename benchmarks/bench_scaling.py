@@ -2,9 +2,9 @@
 state (single and vmapped over 256) by both routes (`method="chain"`, O(n), and `"dense"`,
 Eqs. 4-8 + Cholesky, up to `DENSE_MAX`), MuJoCo's `mj_forward` on the same chains (the MJCF
 of `baselines/mujoco_model.py`, as in `bench_kernel.py`; through `mujoco.MjSpec` beyond its
-XML depth limit), the closed-loop RHS Jacobian
-(jacfwd, 2n tangents) by both routes, the LU of the 2n x 2n Rosenbrock matrix, and the 25 s
-case (i) swing-up (Rodas5P): wall time, steps, cost per step, max |V/(V0 e^-t) - 1|.
+XML depth limit), the closed-loop RHS Jacobian (jacfwd, 2n tangents) by both routes, the LU
+of the 2n x 2n Rosenbrock matrix, and the 25 s case (i) swing-up (Rodas5P; n = 1000 with the
+A = 0 guard δ = 1e-12, minutes): wall time, steps, cost per step, max |V/(V0 e^-t) - 1|.
 Growth exponents are log-log slopes. Quick mode: n = 10, 30, 0.5 s swing-ups."""
 
 from __future__ import annotations
@@ -22,8 +22,11 @@ NS = (10, 30, 100, 300, 1000)
 NS_QUICK = (10, 30)
 DENSE_MAX = 300  # the dense forward dynamics beyond this is minutes of benchmark for nothing
 DENSE_JAC_MAX = 100  # its RHS Jacobian: 0.16 s a call at n = 100 (~4 s at 300)
-SWING_MAX = 300  # 25 s swing-ups up to here; n = 1000 runs SWING_SHORT s (≈ 0.7 s a step there)
+SWING_MAX = 1000  # 25 s swing-ups up to this n; beyond, SWING_SHORT s
 SWING_SHORT = 0.5
+# the A = 0 guard of the swing-up: with the default 1e-15 the n = 1000 run crawls through the
+# A = 0 layer (t = 22.1 s after 10 min, then 2.5 ms of simulated time in 2 min); 1e-12 gets through
+SWING_DELTA = {1000: 1e-12}
 
 
 def run(quick: bool) -> list[dict]:
@@ -116,11 +119,16 @@ def run(quick: bool) -> list[dict]:
 
         # the 25 s case (i) swing-up (n = 1000: SWING_SHORT s)
         t1 = t_full if n <= SWING_MAX else SWING_SHORT
+        ctl = case.controller
+        if n in SWING_DELTA:
+            ctl = px.LyapunovController(
+                ctl.V, ctl.N, delta=SWING_DELTA[n], guard=ctl.guard, method=ctl.method
+            )
         t0 = time.perf_counter()
-        res = px.simulate(case.p, case.controller, case.theta0, t1=t1, throw=False)
+        res = px.simulate(case.p, ctl, case.theta0, t1=t1, throw=False)
         first = time.perf_counter() - t0
         if n <= 100:  # time a second (compiled) run; beyond, the first call minus compile
-            res = px.simulate(case.p, case.controller, case.theta0, t1=t1, throw=False)
+            res = px.simulate(case.p, ctl, case.theta0, t1=t1, throw=False)
             wall = res.wall_time_s
         else:
             wall = first
@@ -134,8 +142,11 @@ def run(quick: bool) -> list[dict]:
             met = bool(res.success) and dev <= 1e-4 and wall <= 60 * swing[10]
         elif n == 300 and t1 == 25.0:
             goal, met = "≤ 300 s", bool(res.success) and wall <= 300
-        rec(f"n = {n}: case (i) swing-up over {t1} s (Rodas5P)", wall, "s", goal=goal,
-            goal_met=met, headline=n in (100, 300),
+        elif n == 1000 and t1 == 25.0:
+            goal, met = "measured, whatever it takes", bool(res.success)
+        d_txt = f", δ = {SWING_DELTA[n]:.0e}" if n in SWING_DELTA else ""
+        rec(f"n = {n}: case (i) swing-up over {t1} s (Rodas5P{d_txt})", wall, "s", goal=goal,
+            goal_met=met, headline=n in (100, 300, 1000),
             details=f"success {bool(res.success)}, {steps} steps, {step[n] * 1e3:.2f} ms/step, "
                     f"max |V/(V0 e^-t) - 1| = {dev:.1e}, first call {first:.1f} s"
                     + (f", {wall / swing[10]:.0f}× the n = 10 run" if 10 in swing and n > 10 else ""))  # fmt: skip
