@@ -117,13 +117,9 @@ def run(quick: bool) -> list[dict]:
             details=(f"dense route {jt['dense'] * 1e6:.0f} µs; " if "dense" in jt else "")
                     + f"LU of the {2 * n}x{2 * n} matrix {t_lu * 1e6:.0f} µs")  # fmt: skip
 
-        # the 25 s case (i) swing-up (n = 1000: SWING_SHORT s)
+        # the 25 s case (i) swing-up (beyond SWING_MAX: SWING_SHORT s)
         t1 = t_full if n <= SWING_MAX else SWING_SHORT
-        ctl = case.controller
-        if n in SWING_DELTA:
-            ctl = px.LyapunovController(
-                ctl.V, ctl.N, delta=SWING_DELTA[n], guard=ctl.guard, method=ctl.method
-            )
+        ctl = px.paper_case("i", n=n, delta=SWING_DELTA.get(n)).controller
         t0 = time.perf_counter()
         res = px.simulate(case.p, ctl, case.theta0, t1=t1, throw=False)
         first = time.perf_counter() - t0

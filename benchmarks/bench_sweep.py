@@ -25,9 +25,12 @@ NAME = "sweep"
 def _pendax_rate(px, case, model, chunk, samples, t1):
     import jax
 
+    from pendax._distributed import sweep_plan
+
     kw = dict(t1=t1, chunk_size=chunk)
     # compile on every device the timed run uses (a sweep of `chunk` samples fills only one)
-    warm = chunk * max(1, min(jax.local_device_count(), -(-samples // chunk)))
+    lanes, devices, _ = sweep_plan(samples, chunk, jax.local_device_count())
+    warm = lanes * devices
     px.sweep(case.p, case.controller, case.smc, case.theta0, model, warm, seed=1, **kw)
     t0 = time.perf_counter()
     r = px.sweep(case.p, case.controller, case.smc, case.theta0, model, samples, seed=2, **kw)
