@@ -73,6 +73,8 @@ def _summary_nominal(case, res, res_timed, compile_s, args, solver_name, a2):
     je = int(np.argmin(np.where(early, nA_all, np.inf)))
     dist = nA_all**2 / (2 * a2 * np.maximum(V_all, 1e-300))
     jd = int(np.argmin(dist))
+    order = np.argsort(tA, kind="stable")
+    reached = order[dist[order] <= 1e-6]
     return {
         "case": case.name,
         "theta_final": thf,
@@ -101,6 +103,7 @@ def _summary_nominal(case, res, res_timed, compile_s, args, solver_name, a2):
         "t_min_norm_A_first_2s": float(tA[je]),
         "min_singular_distance": float(dist[jd]),
         "t_min_singular_distance": float(tA[jd]),
+        "t_reach_manifold": float(tA[reached[0]]) if reached.size else None,
         "singular_distance_definition": "|A|^2 / (2 a2 V), in [0, 1]; 0 on the manifold A = 0",
     }
 
@@ -454,9 +457,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument(
         "--guard",
         choices=GUARDS,
-        default="tikhonov",
-        help="how the A = 0 layer is treated: Tikhonov (default) or exact (A θ̈ = b kept to "
-        "round-off; more steps)",
+        default="slide",
+        help="how the A = 0 layer is treated: slide (default: the loop is handed over to the "
+        "motion that stays on A = 0), tikhonov (the regularised Eq. 36 alone) or exact (A θ̈ = b "
+        "kept to round-off; more steps)",
     )
     r.add_argument("--n", type=_count, default=10,
                    help="number of bodies (default 10, the paper's); from 12 on the dynamics "

@@ -71,12 +71,13 @@ class NominalLoop(eqx.Module):
         return rates, jnp.stack([d.Q_c @ d.Q_c, t * d.V])
 
     def observe(self, t, y, args) -> dict[str, Array]:
-        """`theta`, `thetadot`, `Q_c`, `V`, `norm_A`, `lam`, `residual` ($A\\ddot\\theta - b$)."""
+        """`theta`, `thetadot`, `Q_c`, `V`, `norm_A`, `lam`, `residual` ($A\\ddot\\theta - b$),
+        `slide` (the sliding guard's weight $\\sigma$)."""
         theta, thetadot = self._state(y)
         d = self.controller.diagnostics(self.p, theta, thetadot)
         return dict(
             theta=theta, thetadot=thetadot, Q_c=d.Q_c, V=d.V, norm_A=d.norm_A, lam=d.lam,
-            residual=d.residual,
+            residual=d.residual, slide=d.slide,
         )  # fmt: skip
 
     def observe_manifold(self, t, y, args) -> dict[str, Array]:
@@ -260,11 +261,17 @@ class SimulationError(RuntimeError):
 
 
 FAILURE_HINTS = (
-    (diffrax.RESULTS.max_steps_reached, "increase `max_steps`, or loosen rtol/atol"),
+    (
+        diffrax.RESULTS.max_steps_reached,
+        "increase `max_steps`. With the default guard='slide' the paper's loops need under "
+        "1,000 steps at any rtol from 1e-3 to 1e-10; a run that needs far more is either on "
+        "guard='tikhonov'/'exact' (which crawl through the A = 0 layer: use 'slide') or is "
+        "stiff for another reason (check the gains, the start state's size and rtol/atol)",
+    ),
     (
         diffrax.RESULTS.dt_min_reached,
-        "the step size collapsed: the closed loop may be singular here (A = 0); increase the "
-        "controller's `delta`, or loosen rtol/atol",
+        "the step size collapsed: the closed loop may be singular here (A = 0); use the "
+        "controller's default guard='slide', or increase its `delta`",
     ),
     (
         diffrax.RESULTS.singular,

@@ -1,39 +1,49 @@
 r"""Controllers: the fundamental-equation Lyapunov controller (Eqs. 33–36) and the
 sliding-mode add-on for the uncertain system (Eqs. 38–44).
 
-**The singular manifold.** $Q^C = A^T(b - AM^{-1}Q)/(AM^{-1}A^T)$ is $0/0$ where $A = 0$: at the
-end ($V \to 0$) and, in the paper's cases, once early on when $V$ is forced onto its floor
-$c|e|^2/(2a_2)$ (docs/paper-notes.md, 'The singular manifold'). pendax regularises the $m \times m$ Gram matrix
-$K = G G^T$ (a scalar $d = AM^{-1}A^T$ for one constraint) à la Tikhonov,
+**The singular manifold.** $Q^C = A^T(b - AM^{-1}Q)/(AM^{-1}A^T)$ is $0/0$ where $A = 0$. Along
+any motion that keeps $\dot V = -\alpha V$ (Eq. 35, $\alpha = 2a_{12}/a_2$),
+$\frac{d}{dt}|A|^2 = -\frac{2}{a_2}(a_{12}|A|^2 + c\,e\cdot A)$ is fixed by the state, so the
+loop reaches $A = 0$ in finite time (t* ≈ 0.65 s in case i) whatever the torque; there the
+constraint reads $0 = 0$ and the continuation is not unique (docs/paper-notes.md, 'The
+singular manifold', 'Through A = 0').
+
+**The sliding guard** (`guard="slide"`, the default). pendax continues on the manifold: the
+motion $\ddot\theta_s = -(a_{12}\dot\theta + \kappa A)/a_2$ gives $\dot A = -\kappa A$, so
+$A = 0$ is invariant and attracting, and on it $V = c|e|^2/(2a_2)$ and
+$\dot e = -(a_{12}/a_2)e$ give $\dot V = -\alpha V$ exactly (the Filippov sliding motion of
+the layer). The controller hands over from Eq. (36) to it by a $C^2$ weight $\sigma$ of the
+scale-free distance $\rho = |A|/\sqrt{2a_2V}$ (`slide_weight`): $\ddot\theta =
+(1-\sigma)\ddot\theta_{36} + \sigma\ddot\theta_s$, $Q^C = M\ddot\theta - Q$, with $\sigma = 1$
+for $\rho \le w$ and 0 for $\rho \ge 2w$ (`slide_width` $w$ = 2e-4; 50× wider on the side where
+Eq. 36 drives the loop away from $A = 0$, reached only by a step overshooting it), and
+$\kappa = \sqrt c/(2a_2w)$ (`slide_rate`, matched to the rate at which Eq. 36 arrives). Off
+the band the force is Eq. (36) to the bit. Inside it the constraint is off by
+$A\cdot(\ddot\theta_s - g) = O(|A|)$, which costs V about $2w^2 + 2\sqrt c\,w/(a_2\kappa)
+= 6w^2$ relative. A user V gets
+the same through `AbstractLyapunov.sliding_motion` (autodiff, $O(n^2)$).
+
+**The Tikhonov guard** (`guard="tikhonov"`, and inside Eq. 36 of the sliding guard):
+regularise the $m \times m$ Gram matrix $K = G G^T$ (a scalar $d = AM^{-1}A^T$ for one
+constraint),
 
 $$\lambda = (K^2 + \mu^2 I)^{-1} K (b - AM^{-1}Q), \qquad \mu = \delta\,V,$$
 
-which equals $K^+(b - AM^{-1}Q)$ unless $K \lesssim \delta V$. The guard scales with $V$, so it
-leaves the final convergence ($K \propto V$ as $V \to 0$) untouched; `delta = 1e-15` by
-default (measured in `benchmarks/bench_singular.py`; docs/paper-notes.md, 'Guarding A = 0':
-$\ge 10^{-8}$ visibly changes the run).
-Values and gradients are finite everywhere, $A = 0$ and $V = 0$ included.
+which equals $K^+(b - AM^{-1}Q)$ unless $K \lesssim \delta V$; `delta = 1e-15` by default.
+Values and gradients are finite everywhere, $A = 0$ and $V = 0$ included. Alone, it lets the
+loop slide inside the layer $K \lesssim \mu$, where the constraint is weakened
+($A\ddot\theta - b = -\sigma r$, $\sigma = \mu^2/(K^2 + \mu^2)$), and leave it again
+erratically: V off by ~1e-5 whatever the tolerance, no progress below rtol ~1e-6, gradients
+wrong by orders of magnitude, numbers that depend on round-off (`benchmarks/bench_singular.py`).
 
-**The exact guard** (`guard="exact"`, for the quadratic V of Eq. 35). Tikhonov alone
-weakens the constraint inside the layer $K \lesssim \mu$: $A\ddot\theta - b = -\sigma r$ with
-$\sigma = \mu^2/(K^2 + \mu^2)$, and V drifts from $V_0e^{-\alpha t}$ by $O(\sqrt\delta)$.
-For Eq. (35) $b = A\cdot g + h$ exactly (`QuadraticLyapunov.constraint_split`, $h = 0$ for
+**The exact guard** (`guard="exact"`, for the quadratic V of Eq. 35). For Eq. (35)
+$b = A\cdot g + h$ exactly (`QuadraticLyapunov.constraint_split`, $h = 0$ for
 $\alpha = 2a_{12}/a_2$), so the smooth force $M(g - M^{-1}Q)$, which gives $\ddot\theta = g$,
-satisfies the constraint for every $A$, $A = 0$ included. pendax hands over to it inside the
-layer,
-
-$$Q^C = A^T\lambda + \sigma\,M(g - M^{-1}Q), \qquad A M^{-1} Q^C = (1-\sigma) r + \sigma r = r,$$
-
-so $A\ddot\theta = b$ holds to round-off everywhere (up to $\sigma h$ when $\alpha < 2a_{12}/a_2$)
-and V(t) follows $V_0 e^{-\alpha t}$ to the integration error, independent of $\delta$; outside
-the layer ($\sigma \approx 0$) $Q^C$ is the minimum-norm force of Eq. (34). `guard="tikhonov"`
-(the default) keeps the plain regularisation; a user V (no split) and several constraint rows
-always use it. Measured (`benchmarks/bench_singular.py`, 25 s): max
-$|A\ddot\theta - b|/(\alpha V) \le 10^{-10}$ in all three cases, V within 1.1e-5 of $V_0e^{-t}$
-at the paper's tolerances ($\delta = 10^{-15}$) and within 7e-9 at rtol 1e-8 / atol 1e-12
-($\delta = 10^{-16}$), with the same torque peaks as Tikhonov; but its step count is erratic
-(1,038 to 19,045 steps depending on the case and $\delta$; the hand-over and the minimum-norm
-part balance stiffly inside the layer) and gradients through it blow up, hence not the default.
+satisfies the constraint for every $A$. It hands over to it inside the Tikhonov layer,
+$Q^C = A^T\lambda + \sigma\,M(g - M^{-1}Q)$, so $A\ddot\theta = b$ holds to round-off; but
+$\ddot\theta = g$ drives $A$ through zero ($\dot A = -(ce + a_{12}A)/a_2$), the two parts
+balance stiffly, its step count is erratic (1,038 to 19,045 steps) and its gradients blow up.
+Kept for comparison; a user V (no split) and several constraint rows use Tikhonov instead.
 """
 
 from __future__ import annotations
@@ -57,7 +67,7 @@ __all__ = [
 ]
 
 
-GUARDS = ("tikhonov", "exact")  # the treatments of the A = 0 layer (module docstring)
+GUARDS = ("slide", "tikhonov", "exact")  # the treatments of the A = 0 layer (module docstring)
 
 
 def _check_guard(guard: str) -> None:
@@ -69,6 +79,28 @@ def _safe_ratio(num: Array, den: Array) -> Array:
     """`num / den`, and 0 where `den == 0`, with finite gradients (the double-`where` trick)."""
     ok = den > 0
     return jnp.where(ok, num / jnp.where(ok, den, 1.0), 0.0)
+
+
+SLIDE_WIDE = 50.0  # the sliding band's width on the far side of A = 0, in units of `slide_width`
+
+
+def _smoothstep(x: Array) -> Array:
+    """0 for x <= 0, 1 for x >= 1, the C^2 quintic between."""
+    x = jnp.clip(x, 0.0, 1.0)
+    return x**3 * (10.0 + x * (6.0 * x - 15.0))
+
+
+def slide_weight(
+    rho2: Float[ArrayLike, ""], width: Float[ArrayLike, ""], side: Float[ArrayLike, ""] = 1.0
+) -> Float[Array, ""]:
+    r"""The hand-over weight $\sigma \in [0, 1]$ of the sliding guard (module docstring): 1 for
+    $\rho \le w$, 0 for $\rho \ge 2w$, a $C^2$ quintic step in $\rho^2$ between, with
+    $w$ = `width` where Eq. (36) drives the loop onto $A = 0$ (`side` $\zeta \ge 0$) and
+    `SLIDE_WIDE` times wider where it drives it away ($\zeta \le -1/2$), so that $A = 0$
+    attracts from both sides. In $\rho^2$, so its derivative is finite at $A = 0$."""
+    far = _smoothstep(-2.0 * jnp.asarray(side))
+    w2 = width**2 * (1.0 + (SLIDE_WIDE**2 - 1.0) * far)
+    return _smoothstep((4.0 - rho2 / w2) / 3.0)
 
 
 def fundamental_control(
@@ -107,6 +139,11 @@ def fundamental_control(
     return Q_c, lam
 
 
+def _eq34_guard(guard: str) -> str:
+    """The guard Eq. (34) itself runs with: the sliding guard hands over from Tikhonov's."""
+    return "tikhonov" if guard == "slide" else guard
+
+
 def _eq34(z, W, Y, A, b, mu, split, guard, product):
     r"""Eq. (34) from the solves $z = M^{-1}Q$, $W = M^{-1}A^T$, $Y = N^{-1}W$; `product(v)`
     is $Mv$ (exact guard only). Returns `(Q_c, lam, sigma)`, `sigma` None unless the exact
@@ -138,7 +175,8 @@ def _tikhonov(K: Array, r: Array, mu2: Array) -> Array:
 class ControlDiagnostics(eqx.Module):
     """What the Lyapunov controller sees at one state: `V`, `A`, `b`, `norm_A`, the
     multiplier `lam` ($\\lambda$, Eq. 36's scalar factor), `Q_c`, the controlled accelerations
-    `thetadd` and the constraint residual `residual` $= A\\ddot\\theta - b$."""
+    `thetadd`, the constraint residual `residual` $= A\\ddot\\theta - b$ and the sliding
+    guard's weight `slide` ($\\sigma$: 0 off the manifold, 1 on it; 0 for the other guards)."""
 
     V: Float[Array, ""]
     A: Float[Array, " n"]
@@ -148,6 +186,7 @@ class ControlDiagnostics(eqx.Module):
     Q_c: Float[Array, " n"]
     thetadd: Float[Array, " n"]
     residual: Float[Array, ""]
+    slide: Float[Array, ""]
 
 
 class LyapunovController(eqx.Module):
@@ -160,9 +199,14 @@ class LyapunovController(eqx.Module):
       the fast default), a constant SPD `(n, n)` array, or a callable `N(theta) -> (n, n)`;
     - `delta`: the relative Tikhonov guard of the singular manifold $A = 0$ (module docstring),
       $\mu = \delta V$; `delta = 0` disables it;
-    - `guard`: `"tikhonov"` (default) or `"exact"` (hand over to the constraint-preserving
-      force inside the layer, so $A\ddot\theta = b$ holds to round-off; Eq. 35's V only;
-      module docstring);
+    - `guard`: `"slide"` (default: hand over to the motion that stays on $A = 0$ once the
+      loop reaches it), `"tikhonov"` (Eq. 36 regularised, alone) or `"exact"` (module
+      docstring);
+    - `slide_width`, `slide_rate`: the sliding guard's band $w$ in $\rho = |A|/\sqrt{2a_2V}$
+      (default 2e-4) and the rate $\kappa$ (1/s) at which it pulls $A$ to 0; default None:
+      matched, $\kappa = r/(2w)$ with $r$ = `V.arrival_rate()` ($\sqrt c/a_2$ for Eq. 35), so
+      that at the band's edge the manifold pulls $A$ in as fast as Eq. (36) brings it (a
+      faster pull overshoots: $\kappa$ = 1e4 gave a 1,579 N m spike for ~1e-4 s in case i);
     - `method`: `"auto"` (default), `"dense"` or `"chain"`: with `N = None`, the O(n) route
       (`pendax._chain`) from `pendax._dynamics.CHAIN_MIN_N` bodies on (`"auto"`), never
       (`"dense"`, Eqs. 4-8 and Cholesky) or always (`"chain"`); a given N is always dense.
@@ -173,8 +217,14 @@ class LyapunovController(eqx.Module):
     delta: Float[Array, ""] = eqx.field(
         default=1e-15, converter=lambda x: jnp.asarray(x, jnp.float64)
     )
-    guard: str = eqx.field(default="tikhonov", static=True)
+    guard: str = eqx.field(default="slide", static=True)
     method: str = eqx.field(default="auto", static=True)
+    slide_width: Float[Array, ""] = eqx.field(
+        default=2e-4, converter=lambda x: jnp.asarray(x, jnp.float64)
+    )
+    slide_rate: Float[Array, ""] | None = eqx.field(
+        default=None, converter=lambda x: None if x is None else jnp.asarray(x, jnp.float64)
+    )
 
     def __check_init__(self):
         if not isinstance(self.V, AbstractLyapunov):
@@ -184,6 +234,15 @@ class LyapunovController(eqx.Module):
         c = _concrete(self.delta)
         if c is not None and not (c.shape == () and np.isfinite(c) and c >= 0):
             raise ValueError(f"delta: must be a non-negative scalar, got {c}.")
+        for name in ("slide_width", "slide_rate"):
+            if getattr(self, name) is None:
+                continue
+            c = _concrete(getattr(self, name))
+            if c is not None and not (c.shape == () and np.isfinite(c) and c > 0):
+                raise ValueError(f"{name}: must be a positive finite scalar, got {c}.")
+        c = _concrete(self.slide_width)
+        if c is not None and c >= 0.5:
+            raise ValueError(f"slide_width: must be below 0.5 (rho lies in [0, 1]), got {c}.")
         if self.N is not None and not callable(self.N):
             n = np.asarray(self.N) if _concrete(self.N) is not None else None
             if n is not None:
@@ -219,14 +278,29 @@ class LyapunovController(eqx.Module):
         A, b = lyapunov_constraint(self.V, theta, thetadot)
         N = self._weight(theta)
         split = self.V.constraint_split(theta, thetadot)
-        Q_c, lam = fundamental_control(M, Q, A, b, N, self.delta * v, split, self.guard)
+        Q_c, lam = fundamental_control(
+            M, Q, A, b, N, self.delta * v, split, _eq34_guard(self.guard)
+        )
         if N is not None:
             Q_c = eqx.error_if(
                 Q_c, ~jnp.all(jnp.isfinite(Q_c)), "N(theta) is not SPD (Q_c is not finite)."
             )
         thetadd = spd_solve(M, Q + Q_c)
+        return self._finish(theta, thetadot, v, A, b, lam, Q, Q_c, thetadd, lambda w: M @ w)
+
+    def _finish(self, theta, thetadot, v, A, b, lam, Q, Q_c, thetadd, product):
+        """The sliding guard's hand-over (module docstring), then the diagnostics."""
+        sigma = jnp.zeros(())
+        if self.guard == "slide":
+            rate = self.slide_rate
+            if rate is None:  # matched: A = 0 pulls A in as fast as Eq. (36) brings it at 2w
+                rate = self.V.arrival_rate() / (2.0 * self.slide_width)
+            thetadd_s, rho2, side = self.V.sliding_motion(theta, thetadot, rate)
+            sigma = slide_weight(rho2, self.slide_width, side)
+            thetadd = thetadd + sigma * (thetadd_s - thetadd)
+            Q_c = Q_c + sigma * (product(thetadd_s) - Q - Q_c)
         norm_A = jnp.sqrt(jnp.sum(A**2) + 1e-300)
-        return ControlDiagnostics(v, A, b, norm_A, lam[0], Q_c, thetadd, A @ thetadd - b)
+        return ControlDiagnostics(v, A, b, norm_A, lam[0], Q_c, thetadd, A @ thetadd - b, sigma)
 
     def _diagnostics_chain(self, p, theta, thetadot):
         r"""Eq. (36) in O(n): one chain solve $M^{-1}[Q, A^T]$ and, by linearity,
@@ -246,12 +320,13 @@ class LyapunovController(eqx.Module):
         def product(w):
             return _chain._product(gen, w[:, None])[:, 0]
 
-        Q_c, lam, sigma = _eq34(z, W, A2.T, A2, b1, self.delta * v, split, self.guard, product)
+        Q_c, lam, sigma = _eq34(
+            z, W, A2.T, A2, b1, self.delta * v, split, _eq34_guard(self.guard), product
+        )
         thetadd = z + W @ lam
         if sigma is not None:
             thetadd = thetadd + sigma * (split[0] - z)
-        norm_A = jnp.sqrt(jnp.sum(A**2) + 1e-300)
-        return ControlDiagnostics(v, A, b, norm_A, lam[0], Q_c, thetadd, A @ thetadd - b)
+        return self._finish(theta, thetadot, v, A, b, lam, Q, Q_c, thetadd, product)
 
     def __call__(
         self, p: Pendulum, theta: Float[ArrayLike, " n"], thetadot: Float[ArrayLike, " n"]

@@ -39,6 +39,53 @@ class AbstractLyapunov(eqx.Module):
         """$(g, h)$ with $b = A\\cdot g + h$ exactly (Eq. 32), or None where V has no such
         split (then the controller forms $b - AM^{-1}Q$ directly)."""
 
+    def arrival_rate(self) -> Float[Array, ""]:
+        """The rate (1/s) at which the scale-free distance from $A = 0$ falls as Eq. (36)
+        brings the loop onto it; sets the sliding guard's default pull. 1 for a user V."""
+        return jnp.ones((), jnp.float64)
+
+    def check_consistency(self) -> None:
+        """Raise `ValueError` where $\\alpha$ is known to be inconsistent with V on $A = 0$
+        (checked by `simulate` before any compute); nothing for a user V (docs/paper-notes.md,
+        'Choosing alpha for a user V')."""
+
+    def sliding_motion(
+        self, theta: Float[Array, " n"], thetadot: Float[Array, " n"], rate: Float[ArrayLike, ""]
+    ) -> tuple[Float[Array, " n"], Float[Array, ""]]:
+        r"""The motion that holds the loop on the singular manifold $A = 0$, and the distance
+        from it.
+
+        Returns $(\ddot\theta_s, \rho^2, \zeta)$: $\ddot\theta_s = -H^{-1}(J\dot\theta + \kappa A)$
+        with $H = \partial A/\partial\dot\theta$, $J = \partial A/\partial\theta$ and
+        $\kappa$ = `rate`, so that $\dot A = -\kappa A$ (A = 0 is invariant and attracting);
+        and $\rho^2 = A H^{-1} A^T/(2V)$, the scale-free squared distance from $A = 0$
+        ($|A|^2/(2a_2V) \in [0, 1]$ for Eq. 35); and the side $\zeta \in [-1, 1]$ of the
+        manifold: +1 where Eq. (36) itself drives the loop onto $A = 0$, -1 where it drives it
+        away (the sliding guard holds the loop on $A = 0$ in a wider band there; 1 when
+        unknown). This generic version differentiates V twice
+        ($O(n^2)$ memory); `QuadraticLyapunov` has the closed form. On $A = 0$ the motion
+        keeps $\dot V = -\alpha V$ only where V is consistent there ($b = 0$ wherever
+        $A = 0$; docs/paper-notes.md, 'Choosing alpha for a user V').
+        """
+
+        def grad_v(th, thd):
+            return jax.grad(self, argnums=1)(th, thd)
+
+        A, j_thd = jax.jvp(lambda th: grad_v(th, thetadot), (theta,), (thetadot,))
+        H = jax.jacfwd(grad_v, argnums=1)(theta, thetadot)
+        sol = jnp.linalg.solve(0.5 * (H + H.T), jnp.stack([j_thd + rate * A, A], axis=1))
+        v = self(theta, thetadot)
+        return -sol[:, 0], _safe_ratio(A @ sol[:, 1], 2.0 * v), jnp.ones(())
+
+
+def _safe_ratio(num: Array, den: Array) -> Array:
+    """`num / den`, and 0 where `den <= 0`, with finite gradients (the double-`where` trick)."""
+    ok = den > 0
+    return jnp.where(ok, num / jnp.where(ok, den, 1.0), 0.0)
+
+
+_FLOOR = 1e5 * float(np.finfo(np.float64).eps)  # QuadraticLyapunov.sliding_motion
+
 
 def _check_alpha(alpha) -> Array:
     alpha = jnp.asarray(alpha, dtype=jnp.float64)
@@ -59,7 +106,8 @@ class QuadraticLyapunov(AbstractLyapunov):
 
     Positive definite iff $a_1 > 0$ and $a_1a_2 > a_{12}^2$ (then also $a_2 > 0$). The decay
     rate defaults to $\alpha = 2a_{12}/a_2$, the value that keeps the constraint consistent
-    where $A = 0$ (Sect. 3.2). Exactly $a_2V = \tfrac12|A|^2 + \tfrac12 c|e|^2$ with
+    where $A = 0$ (Sect. 3.2); `simulate` refuses a larger $\alpha$ (`check_consistency`: the
+    constraint cannot hold on $A = 0$), a smaller one keeps the loop off $A = 0$. Exactly $a_2V = \tfrac12|A|^2 + \tfrac12 c|e|^2$ with
     $c = a_1a_2 - a_{12}^2$: $V$ can only fall to $c|e|^2/(2a_2)$ with $A \ne 0$
     (docs/paper-notes.md, "The singular manifold").
     """
@@ -128,6 +176,41 @@ class QuadraticLyapunov(AbstractLyapunov):
         g = -((self.a1 * self.a2 - 2 * self.a12**2) * e + 2 * self.a12 * A) / self.a2**2
         h = (2 * self.a12 / self.a2 - self.alpha) * self(theta, thetadot)
         return g, h
+
+    def sliding_motion(self, theta, thetadot, rate):
+        r"""Closed form for Eq. (35): $\ddot\theta_s = -(a_{12}\dot\theta + \kappa A)/a_2$
+        (so $\dot A = -\kappa A$), $\rho^2 = |A|^2/(2a_2V) \in [0, 1]$ and
+        $\zeta = A\cdot e/(|A||e|)$: under Eq. (36)
+        $\frac{d}{dt}|A|^2 = -\frac2{a_2}(a_{12}|A|^2 + c\,e\cdot A)$, so near $A = 0$ the
+        loop is driven onto it where $\zeta > 0$ and away where $\zeta < 0$. On $A = 0$ with
+        $\alpha = 2a_{12}/a_2$ the motion gives $\dot V = -\alpha V$ exactly."""
+        e = theta - self.theta_f
+        A = self.a2 * thetadot + self.a12 * e
+        thetadd = -(self.a12 * thetadot + rate * A) / self.a2
+        side = (A @ e) / jnp.sqrt((A @ A) * (e @ e) + 1e-300)
+        # round-off floor of A (e = theta - theta_f loses digits near the target): below it
+        # the state resolves no A, and rho would grow as V -> 0 while nothing moves
+        scale = self.a12 * (jnp.max(jnp.abs(theta)) + jnp.max(jnp.abs(self.theta_f)))
+        noise2 = theta.size * (_FLOOR * (scale + self.a2 * jnp.max(jnp.abs(thetadot)))) ** 2
+        rho2 = _safe_ratio(A @ A, 2.0 * self.a2 * self(theta, thetadot) + noise2)
+        return thetadd, rho2, side
+
+    def arrival_rate(self) -> Float[Array, ""]:
+        r"""$\sqrt c/a_2$: near $A = 0$, $\dot\rho \approx -(\sqrt c/a_2)\,\zeta$ under Eq. (36)."""
+        return jnp.sqrt(self.c) / self.a2
+
+    def check_consistency(self) -> None:
+        r"""`ValueError` if $\alpha > 2a_{12}/a_2$ (concrete values only): then $b < 0$ on
+        $A = 0$, V would have to fall below its floor $c|e|^2/(2a_2)$, and the constraint
+        cannot hold once the loop reaches the manifold (Sect. 3.2)."""
+        ca, c2, c12 = (_concrete(x) for x in (self.alpha, self.a2, self.a12))
+        if None not in (ca, c2, c12) and ca > 2 * c12 / c2 * (1 + 1e-12):
+            raise ValueError(
+                f"alpha: {float(ca)} breaks the consistency condition alpha <= 2*a12/a2 = "
+                f"{2 * float(c12) / float(c2)} (Sect. 3.2): V would have to fall below its floor "
+                "c|e|^2/(2 a2), so the constraint cannot hold once the loop reaches A = 0; leave "
+                "alpha out for 2*a12/a2."
+            )
 
     @property
     def c(self) -> Float[Array, ""]:

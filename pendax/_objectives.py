@@ -77,6 +77,13 @@ OBJECTIVE_TERMS = ("effort", "peak", "settle", "terminal", "singular", "track", 
 
 UNCERTAIN_TERMS = ("track", "Qu")
 
+TUNE_RTOL, TUNE_ATOL = 1e-9, 1e-11
+"""The nominal tuning problem's default tolerances. The gradients go through frozen steps, and
+where the loop reaches A = 0 the torque falls by a factor ~5 within ~1e-4 s (the sliding
+guard's hand-over, `pendax._control`): at the paper's rtol 1e-7 the steps resolve that drop
+well enough for the objective but not for its gradient (effort: 4.5e-3 off central
+differences, case i, T = 3 s); from rtol 1e-9 it is within 5e-5, at about twice the steps."""
+
 
 class TuningProblem(eqx.Module):
     """What is solved for each gain value: the nominal pendulum `p`, the actual one(s)
@@ -130,7 +137,7 @@ def make_problem(
     `uncertain=True` solves the coupled nominal + actual system (Eqs. 46–47) with the paper's
     actual densities, or `p_actual`, or (`samples > 0`) a batch of `samples` random ones
     (`sample_actual_pendulums`, robust tuning: the objective is the batch mean). Defaults:
-    the paper's tolerances (rtol 1e-7; atol 1e-9 nominal, 1e-10 uncertain). `checkpoints`
+    `TUNE_RTOL`/`TUNE_ATOL` (1e-9/1e-11) nominal, the paper's 1e-7/1e-10 uncertain. `checkpoints`
     (reverse mode): `"auto"` (one per step up to 4,096 for a single system, diffrax's
     logarithmic default for a batch), an integer, or None (diffrax's default).
     """
@@ -158,8 +165,8 @@ def make_problem(
         t1=float(t1),
         uncertain=bool(uncertain),
         batched=batched,
-        rtol=float(rtol if rtol is not None else pc.rtol),
-        atol=float(atol if atol is not None else (pc.atol_uncertain if uncertain else pc.atol)),
+        rtol=float(rtol if rtol is not None else (pc.rtol if uncertain else TUNE_RTOL)),
+        atol=float(atol if atol is not None else (pc.atol_uncertain if uncertain else TUNE_ATOL)),
         max_steps=int(max_steps),
         dt0=float(dt0 if dt0 is not None else (1e-6 if uncertain else 1e-4)),
         mode=mode,

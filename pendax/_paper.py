@@ -42,7 +42,7 @@ def paper_case(
     n: int = 10,
     start: str = "equilibrium",
     delta: float | None = None,
-    guard: str = "tikhonov",
+    guard: str = "slide",
     a1: float = 1.0,
     a2: float = 1.0,
     a12: float = 0.5,
@@ -51,7 +51,7 @@ def paper_case(
 
     `start="equilibrium"` (default) starts at rest in the stable static equilibrium, as the
     paper says; `start="zero"` at θ = 0 at rest. `delta` overrides the controller's A = 0 guard,
-    `guard` picks it (`LyapunovController`: `"tikhonov"` or `"exact"`).
+    `guard` picks it (`LyapunovController`: `"slide"`, the default, `"tikhonov"` or `"exact"`).
     """
     if case not in PAPER_CASES:
         raise ValueError(f"case: must be one of {sorted(PAPER_CASES)}, got {case!r}.")

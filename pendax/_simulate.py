@@ -20,6 +20,7 @@ from jaxtyping import Array, ArrayLike, Float
 from ._closed_loop import (
     CoupledLoop,
     NominalLoop,
+    SimulationError,
     raise_on_failure,
     solve_loop,
     solver_stats,
@@ -33,21 +34,75 @@ __all__ = ["NominalResult", "UncertainResult", "simulate", "simulate_uncertain"]
 
 class _RunResult(eqx.Module):
     """What every run carries besides its samples: `stats` (dict of work counters), `result`
-    (diffrax's `RESULTS`), `wall_time_s` (includes compilation on a first call)."""
+    (diffrax's `RESULTS`), `wall_time_s` (includes compilation on a first call), and whether
+    the Lyapunov constraint held: `V_error` = max $|V/(V_0e^{-\\alpha t}) - 1|$ over the saved
+    times where $V_0e^{-\\alpha t} \\ge 10^{-6}V_0$, against `V_tol` (`decay_error`)."""
 
     stats: dict
     result: diffrax.RESULTS
     wall_time_s: float
+    V_error: Array
+    V_tol: Array
 
     @property
-    def success(self) -> Array:
-        """Whether the solve succeeded (a boolean array; scalar unless batched)."""
+    def solved(self) -> Array:
+        """Whether the solver reached t1 (a boolean array; scalar unless batched)."""
         return self.result == diffrax.RESULTS.successful
 
     @property
+    def constraint_held(self) -> Array:
+        """Whether V followed $V_0e^{-\\alpha t}$ within `V_tol` (Eqs. 30-31)."""
+        return self.V_error <= self.V_tol
+
+    @property
+    def success(self) -> Array:
+        """Whether the solve reached t1 *and* the constraint held (`solved & constraint_held`)."""
+        return self.solved & self.constraint_held
+
+    @property
     def message(self) -> str:
-        """diffrax's reason for a failure ('' on success), for an unbatched result."""
-        return str(diffrax.RESULTS[self.result]).strip()
+        """Why the run failed ('' on success), for an unbatched result."""
+        if not bool(self.solved):
+            return str(diffrax.RESULTS[self.result]).strip()
+        if not bool(self.constraint_held):
+            return _constraint_message(self.V_error, self.V_tol)
+        return ""
+
+
+def decay_error(t: Array, V: Array, alpha: Array) -> Array:
+    """max $|V/(V_0e^{-\\alpha t}) - 1|$ over the times where $V_0e^{-\\alpha t} \\ge 10^{-6}V_0$
+    (below that V sits at the tolerances' floor), `V[0]` being $V_0$; inf if V is not finite."""
+    ref = V[..., :1] * jnp.exp(-alpha * (t - t[..., :1]))
+    keep = ref >= 1e-6 * V[..., :1]
+    err = jnp.where(keep, jnp.abs(V / jnp.where(keep, ref, 1.0) - 1.0), 0.0)
+    return jnp.where(jnp.all(jnp.isfinite(V), axis=-1), jnp.max(err, axis=-1), jnp.inf)
+
+
+def default_V_tol(rtol: float) -> float:
+    """How far V may leave $V_0e^{-\\alpha t}$ before a run reports the constraint broken:
+    max(50 rtol, 1e-4) (the sliding guard keeps it within max(50 rtol, 1e-6) on the paper's
+    cases at rtol 1e-3 ... 1e-10; the older guards need the 1e-4 at the paper's tolerances)."""
+    return max(50.0 * float(rtol), 1e-4)
+
+
+def _constraint_message(err, tol) -> str:
+    return (
+        f"the Lyapunov constraint did not hold: V left V0 exp(-alpha t) by {float(err):.3g} "
+        f"(allowed {float(tol):.3g}). Check that alpha is consistent with V (alpha <= "
+        "2*a12/a2 for Eq. 35; for a user V, b = 0 wherever A = 0), and use the default "
+        "guard='slide' (a large delta, or guard='tikhonov' at loose tolerances, breaks it)"
+    )
+
+
+def _check_V_start(controller, theta0, thetadot0) -> None:
+    """V must be positive at the start (a Lyapunov function; `ValueError` otherwise)."""
+    v = float(controller.V(theta0, thetadot0))
+    if not (np.isfinite(v) and v > 0):
+        raise ValueError(
+            f"controller.V: must be positive at the start state, got V(theta0, thetadot0) = {v} "
+            "(a Lyapunov function is positive away from its target; at the target there is "
+            "nothing to control)."
+        )
 
 
 def _state_vector(name: str, v, n: int, default=None) -> Array:
@@ -73,6 +128,7 @@ def _check_controller(p: Pendulum, controller: LyapunovController) -> None:
             f"controller: its target theta_f has shape {jnp.shape(theta_f)}, the pendulum has "
             f"n = {p.n} bodies."
         )
+    controller.V.check_consistency()
     N = controller.N
     if N is not None and not callable(N) and jnp.shape(N) != (p.n, p.n):
         raise ValueError(f"controller.N: expected shape ({p.n}, {p.n}), got {jnp.shape(N)}.")
@@ -131,7 +187,8 @@ class NominalResult(_RunResult):
     """A nominal closed-loop run sampled at `t` (every 0.01 s by default).
 
     `theta`, `thetadot` `(T, n)`; `Q_c` `(T, n)`; `V`, `norm_A` (|A|), `lam` (λ of Eq. 36),
-    `residual` ($A\\ddot\\theta - b$) `(T,)`. With `save_steps=True` also `t_steps`,
+    `residual` ($A\\ddot\\theta - b$), `slide` (the sliding guard's weight: 1 on A = 0)
+    `(T,)`. With `save_steps=True` also `t_steps`,
     `norm_A_steps`, `V_steps` at every accepted solver step (the minimum of |A| is sharp).
     `stats`: steps accepted/rejected, RHS/Jacobian evaluations, LU factorisations; `result`,
     `success`, `message`, `wall_time_s` (includes compilation on a first call).
@@ -145,6 +202,7 @@ class NominalResult(_RunResult):
     norm_A: Float[Array, " T"]
     lam: Float[Array, " T"]
     residual: Float[Array, " T"]
+    slide: Float[Array, " T"]
     t_steps: Float[Array, " S"] | None
     norm_A_steps: Float[Array, " S"] | None
     V_steps: Float[Array, " S"] | None
@@ -175,6 +233,7 @@ def simulate(
     save_steps: bool = False,
     throw: bool = True,
     progress: bool = False,
+    V_tol: float | None = None,
 ) -> NominalResult:
     """Simulate the nominal closed loop $M\\ddot\\theta = Q + Q^C$ from $(\\theta_0, \\dot\\theta_0)$.
 
@@ -188,9 +247,11 @@ def simulate(
     - `ts`: the save times (default every `dt_save` = 0.01 s); `save_steps`: also save |A|
       and V at every step.
     - `dt0`, `max_steps`: first step and step budget.
-    - `throw`: raise `SimulationError` with diffrax's reason and a hint on failure (else
-      return the result with `success=False`).
+    - `throw`: raise `SimulationError` with diffrax's reason and a hint on failure, or when
+      the constraint did not hold (else return the result with `success=False`).
     - `progress`: diffrax's progress meter.
+    - `V_tol`: how far V may leave $V_0e^{-\\alpha t}$ (`V_error`) before the run counts as
+      failed; default `default_V_tol(rtol)` = max(50 rtol, 1e-4).
 
     `dtmax` (default 0.2 s; None: unbounded) caps the step: while the loop slides along A = 0
     the error estimate allows steps of 0.7 s, and one of them can jump over the exit from the
@@ -207,6 +268,7 @@ def simulate(
         raise ValueError(f"dtmax: must be positive (or None), got {dtmax}.")
     ss = stepsize_controller or diffrax.PIDController(rtol=rtol, atol=atol, dtmax=dtmax)
     _check_controller(p, controller)
+    _check_V_start(controller, theta0, thetadot0)
     ts = _save_times(t1, ts, dt_save)
     loop = NominalLoop(p, controller)
     subs = [diffrax.SubSaveAt(ts=ts, fn=loop.observe)]
@@ -216,8 +278,14 @@ def simulate(
         loop, (theta0, thetadot0), t1, diffrax.SaveAt(subs=subs), solver, ss, dt0, max_steps,
         progress,
     )  # fmt: skip
+    V_err = decay_error(sol.ts[0], sol.ys[0]["V"], controller.V.alpha)
+    V_tol = jnp.asarray(default_V_tol(getattr(ss, "rtol", rtol)) if V_tol is None else V_tol)
     if throw:
         raise_on_failure(sol.result, "The nominal closed-loop solve")
+        if not bool(V_err <= V_tol):
+            raise SimulationError(
+                f"The nominal closed-loop solve failed: {_constraint_message(V_err, V_tol)}."
+            )
     t_steps = steps = None
     if save_steps:
         t_steps, steps = _saved_steps(sol, 1)
@@ -225,7 +293,7 @@ def simulate(
         t=sol.ts[0], **sol.ys[0], t_steps=t_steps,
         norm_A_steps=None if steps is None else steps["norm_A"],
         V_steps=None if steps is None else steps["V"], stats=stats, result=sol.result,
-        wall_time_s=wall,
+        wall_time_s=wall, V_error=V_err, V_tol=V_tol,
     )  # fmt: skip
 
 
@@ -276,13 +344,15 @@ def simulate_uncertain(
     max_steps: int = 400_000,
     throw: bool = True,
     progress: bool = False,
+    V_tol: float | None = None,
 ) -> UncertainResult:
     """Simulate the nominal system and the actual (uncertain) one together, Eqs. (46)–(47).
 
     **Arguments:** as for `simulate`, plus `p_actual` (the actual pendulum), `smc` (the
     sliding-mode add-on, or None to apply $Q^C$ alone to the actual system and show what
     $Q^u$ does) and `theta_a0`, `thetadot_a0` (the actual start; default the nominal one,
-    Remark 5). Defaults follow Sect. 4.2: rtol 1e-7, atol 1e-10, 25 s, `Rodas5P`.
+    Remark 5). Defaults follow Sect. 4.2: rtol 1e-7, atol 1e-10, 25 s, `Rodas5P`. `V_error`
+    and `success` are about the nominal V.
 
     **Returns:** an `UncertainResult`.
     """
@@ -296,11 +366,21 @@ def simulate_uncertain(
     solver = Rodas5P() if solver is None else solver
     ss = stepsize_controller or diffrax.PIDController(rtol=rtol, atol=atol)
     _check_controller(p, controller)
+    _check_V_start(controller, theta0, thetadot0)
     ts = _save_times(t1, ts, dt_save)
     loop = CoupledLoop(p, p_actual, controller, smc)
     y0 = (theta0, thetadot0, theta_a0, thetadot_a0)
     saveat = diffrax.SaveAt(ts=ts, fn=loop.observe)
     sol, stats, wall = _timed_solve(loop, y0, t1, saveat, solver, ss, dt0, max_steps, progress)
+    V_err = decay_error(sol.ts, sol.ys["V"], controller.V.alpha)
+    V_tol = jnp.asarray(default_V_tol(getattr(ss, "rtol", rtol)) if V_tol is None else V_tol)
     if throw:
         raise_on_failure(sol.result, "The coupled nominal + actual solve")
-    return UncertainResult(t=sol.ts, **sol.ys, stats=stats, result=sol.result, wall_time_s=wall)
+        if not bool(V_err <= V_tol):
+            raise SimulationError(
+                f"The coupled nominal + actual solve failed: {_constraint_message(V_err, V_tol)}."
+            )
+    return UncertainResult(
+        t=sol.ts, **sol.ys, stats=stats, result=sol.result, wall_time_s=wall, V_error=V_err,
+        V_tol=V_tol,
+    )  # fmt: skip

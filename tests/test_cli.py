@@ -60,8 +60,9 @@ def test_nominal_files_and_summary(outdir):
     np.testing.assert_allclose(s["peak_abs_Qc"], np.abs(z["Qc"]).max(0), rtol=1e-14)
     dev = np.max(np.abs(z["V"] / (z["V"][0] * np.exp(-t)) - 1))
     assert s["max_rel_dev_V_from_exponential"] == pytest.approx(dev, rel=1e-12)
-    assert 0.6 <= s["t_min_norm_A_first_2s"] <= 0.7  # the grazing of A = 0 (docs/paper-notes.md)
-    assert s["guard"] == "tikhonov" and s["delta"] == 1e-15
+    # the loop reaches A = 0 (|A|^2/(2 a2 V) <= 1e-6) at t* = 0.651 s (docs/paper-notes.md)
+    assert 0.64 <= s["t_reach_manifold"] <= 0.66
+    assert s["guard"] == "slide" and s["delta"] == 1e-15
 
 
 def test_uncertain_files_and_summary(outdir):

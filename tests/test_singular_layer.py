@@ -1,0 +1,204 @@
+"""The closed loop through the singular manifold A = 0 (`guard="slide"`, the default;
+docs/paper-notes.md, 'Through A = 0'): in the user's setting (n = 10, 25 s, default
+controller), every tolerance from 1e-3 to 1e-10 integrates in a few hundred steps with V on
+V0 e^{-αt}; a run whose constraint breaks says so; inconsistent input is refused first."""
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import pendax as px
+
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("singular_layer")]
+
+RTOLS = (1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 1e-8, 1e-9, 1e-10)
+
+
+def _traced_tolerances(rtol):
+    """rtol/atol as arrays: one compilation serves every tolerance."""
+    return dict(rtol=jnp.asarray(rtol), atol=jnp.asarray(rtol / 100))
+
+
+def _limit(rtol):
+    """The issue's bound: max |V/(V0 e^-αt) - 1| <= max(50 rtol, 1e-6)."""
+    return max(50 * rtol, 1e-6)
+
+
+@pytest.fixture(scope="module")
+def tolerance_runs():
+    """Cases (i)-(iii), n = 10, 25 s, the default controller, atol = rtol/100."""
+    out = {}
+    for case in ("i", "ii", "iii"):
+        pc = px.paper_case(case)
+        for rtol in RTOLS:
+            r = px.simulate(pc.p, pc.controller, pc.theta0, t1=25.0, max_steps=20_000,
+                            throw=False, **_traced_tolerances(rtol))  # fmt: skip
+            out[case, rtol] = r
+    return out
+
+
+# measured (2e-4 band, matched κ): steps 181-803 over all 24 runs (the most: case iii at 1e-10);
+# V error 2.1e-4 (case i, rtol 1e-3) down to 1.3e-7 (every case from rtol 1e-7 on)
+@pytest.mark.parametrize("case", ["i", "ii", "iii"])
+def test_every_tolerance_integrates_with_V_on_its_exponential(tolerance_runs, case):
+    for rtol in RTOLS:
+        r = tolerance_runs[case, rtol]
+        assert bool(r.solved), (case, rtol, r.message)
+        assert int(r.stats["steps"]) <= 3000, (case, rtol)
+        assert float(r.V_error) <= _limit(rtol), (case, rtol, float(r.V_error))
+        assert bool(r.success) and bool(r.constraint_held)
+        # V_error is the figure the docs quote: recompute it from V(t)
+        t, V = np.asarray(r.t), np.asarray(r.V)
+        ref = V[0] * np.exp(-t)
+        keep = ref >= 1e-6 * V[0]
+        assert float(r.V_error) == pytest.approx(np.max(np.abs(V[keep] / ref[keep] - 1)))
+
+
+@pytest.mark.parametrize("case", ["i", "ii", "iii"])
+def test_V_error_converges_to_the_guard_bias(tolerance_runs, case):
+    """From rtol 1e-7 on the error is the sliding guard's bias (~6w² = 2.4e-7 with the matched
+    κ), the same at every tolerance (measured 1.3e-7 ... 1.5e-7), not the Tikhonov guard's
+    2-8e-6."""
+    errs = [float(tolerance_runs[case, r].V_error) for r in RTOLS[4:]]
+    assert max(errs) <= 3e-7
+    assert max(errs) / min(errs) <= 1.3
+
+
+def test_the_loop_slides_after_t_star_and_ends_on_the_manifold(tolerance_runs):
+    """t* = 0.651 s in case (i): before it Eq. (36) (σ = 0), after it the sliding motion
+    (σ = 1) to the end, at every tolerance; the torque peak is reached before t*."""
+    for rtol in RTOLS:
+        r = tolerance_runs["i", rtol]
+        t, sl = np.asarray(r.t), np.asarray(r.slide)
+        assert np.all(sl[t <= 0.64] == 0.0) and np.all(sl[t >= 0.67] == 1.0), rtol
+        peak = np.argmax(np.abs(np.asarray(r.Q_c)).max(axis=1))
+        assert t[peak] < 0.65
+        # measured 290.199 N m at every rtol <= 1e-4 (290.198 at 1e-3), as the Tikhonov runs
+        assert np.abs(np.asarray(r.Q_c)).max() == pytest.approx(290.199, abs=2e-2)
+
+
+def _draws(seed, count):
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(count):
+        a1, a2 = rng.uniform(0.5, 2.0, 2)
+        a12 = rng.uniform(0.1, 0.9) * np.sqrt(a1 * a2)
+        out.append((a1, a2, a12, rng.uniform(0.5, 3.5) * np.pi))
+    return out
+
+
+# measured (seed 5, 4 draws x 3 tolerances): steps 170-2,157 (the most: θf = 9.5 rad at 1e-10),
+# V error <= 2.2e-3 at 1e-3 (limit 5e-2), <= 2.1e-6 at 1e-6, <= 1.4e-7 at 1e-10
+def test_random_feasible_gains_and_targets():
+    p, theta0 = px.paper_pendulum(10), px.static_equilibrium(px.paper_pendulum(10))
+    for a1, a2, a12, tf in _draws(5, 4):
+        ctrl = px.LyapunovController(px.QuadraticLyapunov(tf, a1, a2, a12, n=10))
+        for rtol in (1e-3, 1e-6, 1e-10):
+            r = px.simulate(p, ctrl, theta0, t1=25.0, max_steps=20_000, throw=False,
+                            **_traced_tolerances(rtol))  # fmt: skip
+            what = (a1, a2, a12, tf, rtol)
+            assert bool(r.success), (what, r.message)
+            assert int(r.stats["steps"]) <= 3000, what
+            assert float(r.V_error) <= _limit(rtol), (what, float(r.V_error))
+
+
+def test_a_user_V_with_a_quartic_term():
+    """V = Eq. (35) + k|e|⁴/4 with α = 2a12/a2 (consistent at the target, b ≥ 0 on A = 0:
+    docs/paper-notes.md, 'Choosing alpha for a user V'), through the generic sliding motion."""
+    pc = px.paper_case("i")
+    tf = pc.controller.V.theta_f
+
+    def fn(theta, thetadot):
+        e = theta - tf
+        return 0.5 * e @ e + 0.5 * thetadot @ thetadot + 0.5 * thetadot @ e + 0.0125 * (e @ e) ** 2
+
+    ctrl = px.LyapunovController(px.CustomLyapunov(fn, alpha=1.0, theta_f=tf))
+    r = px.simulate(pc.p, ctrl, pc.theta0, t1=25.0, throw=False)
+    assert bool(r.success), r.message
+    assert float(r.V_error) <= 1e-6
+    assert np.max(np.abs(np.asarray(r.theta)[-1] - np.pi)) < 1e-3
+
+
+def test_a_broken_constraint_is_reported_and_raised():
+    """The Tikhonov guard with δ = 1e-8 reaches t1 with V off V0 e^-t by ~1.7 (measured): not a
+    success, and `throw=True` raises with what failed."""
+    pc = px.paper_case("i", guard="tikhonov", delta=1e-8)
+    r = px.simulate(pc.p, pc.controller, pc.theta0, t1=25.0, throw=False)
+    assert bool(r.solved) and not bool(r.constraint_held) and not bool(r.success)
+    assert float(r.V_error) > 0.1
+    assert "Lyapunov constraint did not hold" in r.message
+    with pytest.raises(px.SimulationError, match="constraint did not hold"):
+        px.simulate(pc.p, pc.controller, pc.theta0, t1=25.0)
+
+
+def test_inconsistent_alpha_and_non_positive_V_are_refused_before_compute():
+    pc = px.paper_case("i")
+    V = px.QuadraticLyapunov(np.pi, a1=2.0, a2=1.0, a12=0.8, alpha=3.2, n=10)
+    with pytest.raises(ValueError, match="consistency condition"):
+        px.simulate(pc.p, px.LyapunovController(V), pc.theta0)
+    with pytest.raises(ValueError, match="consistency condition"):
+        px.simulate_uncertain(pc.p, pc.p_actual, px.LyapunovController(V), pc.smc, pc.theta0)
+    # α below 2 a12/a2 is allowed (the loop stays off A = 0)
+    ok = px.QuadraticLyapunov(np.pi, a1=2.0, a2=1.0, a12=0.8, alpha=1.2, n=10)
+    ok.check_consistency()
+    neg = px.CustomLyapunov(lambda th, thd: -(th @ th) - thd @ thd - 1.0, alpha=1.0)
+    with pytest.raises(ValueError, match="positive at the start"):
+        px.simulate(pc.p, px.LyapunovController(neg), pc.theta0)
+
+
+def test_slide_parameters_are_checked_and_traced():
+    V = px.QuadraticLyapunov(np.pi, n=3)
+    for bad in (0.0, -1.0, np.nan, 0.5):
+        with pytest.raises(ValueError, match="slide_width"):
+            px.LyapunovController(V, slide_width=bad)
+    with pytest.raises(ValueError, match="slide_rate"):
+        px.LyapunovController(V, slide_rate=0.0)
+    with pytest.raises(ValueError, match="guard"):
+        px.LyapunovController(V, guard="clip")
+    c = px.LyapunovController(V)
+    assert c.guard == "slide" and float(c.slide_width) == 2e-4 and c.slide_rate is None
+    # the band and the rate are array leaves: new values do not recompile
+    leaves = eqx.filter(c, eqx.is_array)
+    assert leaves.slide_width is not None
+    assert eqx.filter(px.LyapunovController(V, slide_rate=3e3), eqx.is_array).slide_rate is not None
+
+
+def _fd(J, z, name, h):
+    zp, zm = dict(z), dict(z)
+    zp[name] = z[name] + h
+    zm[name] = z[name] - h
+    return (float(J(zp)[0]) - float(J(zm)[0])) / (2 * h)
+
+
+GRAD_TERMS = ("effort", "peak", "settle", "terminal", "singular")
+
+
+@pytest.mark.parametrize(
+    "mode, t1",
+    [("reverse", 3.0), ("forward", 3.0), ("reverse", 25.0)],
+)
+def test_gradients_through_the_hand_over_match_central_differences(mode, t1):
+    """`value_and_grad` of every nominal term w.r.t. a1 and a12 against central differences
+    (h = 1e-4 in z), n = 10, case (i), at the paper's gains and at a random feasible point, with
+    the tuner's defaults; the horizons cross t* = 0.65 s."""
+    from pendax._gains import GainMap
+    from pendax._objectives import make_objective, make_problem, value_and_grad
+
+    prob = make_problem("i", 10, t1, mode=mode)
+    gm = GainMap()
+    paper = {k: jnp.asarray(v) for k, v in gm.to_z(dict(a1=1.0, a2=1.0, a12=0.5)).items()}
+    other = dict(paper, a1=paper["a1"] + 0.3, a12=paper["a12"] - 0.4)
+    names = ("a1", "a12")
+    weights = {k: 0.0 for k in GRAD_TERMS}
+    for term in GRAD_TERMS:
+        w = dict(weights, **{term: 1.0})
+        vg = value_and_grad(prob, w, gm, names=names)
+        J = make_objective(prob, w, gm)
+        for z in (paper, other):
+            (_, aux), g = vg(z)
+            assert bool(aux["ok"])
+            for name in names:
+                fd = _fd(J, z, name, 1e-4)
+                # measured (T = 3 s, reverse): effort ≤ 5e-5, the others ≤ 1e-5
+                assert float(g[name]) == pytest.approx(fd, rel=1e-4, abs=1e-9), (term, name)
