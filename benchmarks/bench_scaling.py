@@ -24,9 +24,9 @@ DENSE_MAX = 300  # the dense forward dynamics beyond this is minutes of benchmar
 DENSE_JAC_MAX = 100  # its RHS Jacobian: 0.16 s a call at n = 100 (~4 s at 300)
 SWING_MAX = 1000  # 25 s swing-ups up to this n; beyond, SWING_SHORT s
 SWING_SHORT = 0.5
-# the A = 0 guard of the swing-up: with the default 1e-15 the n = 1000 run crawls through the
-# A = 0 layer (t = 22.1 s after 10 min, then 2.5 ms of simulated time in 2 min); 1e-12 gets through
-SWING_DELTA = {1000: 1e-12}
+# the A = 0 guard of the swing-up: with the Tikhonov guard alone (the default before the
+# sliding guard) the n = 1000 run crawled through the A = 0 layer and needed delta = 1e-12
+SWING_DELTA: dict[int, float] = {}  # per-n A = 0 guard overrides (none: the default sliding guard)
 
 
 def run(quick: bool) -> list[dict]:
