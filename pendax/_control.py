@@ -56,7 +56,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from ._dynamics import generalized_forces, mass_matrix, spd_solve, use_chain
-from ._lyapunov import AbstractLyapunov, lyapunov_constraint
+from ._lyapunov import AbstractLyapunov, _safe_ratio, lyapunov_constraint
 from ._pendulum import Pendulum, _concrete
 
 __all__ = [
@@ -73,12 +73,6 @@ GUARDS = ("slide", "tikhonov", "exact")  # the treatments of the A = 0 layer (mo
 def _check_guard(guard: str) -> None:
     if guard not in GUARDS:
         raise ValueError(f"guard: must be one of {GUARDS}, got {guard!r}.")
-
-
-def _safe_ratio(num: Array, den: Array) -> Array:
-    """`num / den`, and 0 where `den == 0`, with finite gradients (the double-`where` trick)."""
-    ok = den > 0
-    return jnp.where(ok, num / jnp.where(ok, den, 1.0), 0.0)
 
 
 SLIDE_WIDE = 50.0  # the sliding band's width on the far side of A = 0, in units of `slide_width`

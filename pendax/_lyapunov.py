@@ -51,7 +51,7 @@ class AbstractLyapunov(eqx.Module):
 
     def sliding_motion(
         self, theta: Float[Array, " n"], thetadot: Float[Array, " n"], rate: Float[ArrayLike, ""]
-    ) -> tuple[Float[Array, " n"], Float[Array, ""]]:
+    ) -> tuple[Float[Array, " n"], Float[Array, ""], Float[Array, ""]]:
         r"""The motion that holds the loop on the singular manifold $A = 0$, and the distance
         from it.
 

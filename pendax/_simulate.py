@@ -94,6 +94,21 @@ def _constraint_message(err, tol) -> str:
     )
 
 
+def _constraint_check(sol_t, V, controller, ss, rtol, V_tol):
+    """`(V_error, V_tol)` of a run (`decay_error`, `default_V_tol` unless `V_tol` is given);
+    both arrays, as the results carry them."""
+    V_err = decay_error(sol_t, V, controller.V.alpha)
+    V_tol = jnp.asarray(default_V_tol(getattr(ss, "rtol", rtol)) if V_tol is None else V_tol)
+    return V_err, V_tol
+
+
+def _raise_on_failure(result, V_err, V_tol, what) -> None:
+    """`raise_on_failure` for the solve, then `SimulationError` if the constraint broke."""
+    raise_on_failure(result, what)
+    if not bool(V_err <= V_tol):
+        raise SimulationError(f"{what} failed: {_constraint_message(V_err, V_tol)}.")
+
+
 def _check_V_start(controller, theta0, thetadot0) -> None:
     """V must be positive at the start (a Lyapunov function; `ValueError` otherwise)."""
     v = float(controller.V(theta0, thetadot0))
@@ -278,14 +293,9 @@ def simulate(
         loop, (theta0, thetadot0), t1, diffrax.SaveAt(subs=subs), solver, ss, dt0, max_steps,
         progress,
     )  # fmt: skip
-    V_err = decay_error(sol.ts[0], sol.ys[0]["V"], controller.V.alpha)
-    V_tol = jnp.asarray(default_V_tol(getattr(ss, "rtol", rtol)) if V_tol is None else V_tol)
+    V_err, V_tol = _constraint_check(sol.ts[0], sol.ys[0]["V"], controller, ss, rtol, V_tol)
     if throw:
-        raise_on_failure(sol.result, "The nominal closed-loop solve")
-        if not bool(V_err <= V_tol):
-            raise SimulationError(
-                f"The nominal closed-loop solve failed: {_constraint_message(V_err, V_tol)}."
-            )
+        _raise_on_failure(sol.result, V_err, V_tol, "The nominal closed-loop solve")
     t_steps = steps = None
     if save_steps:
         t_steps, steps = _saved_steps(sol, 1)
@@ -372,14 +382,9 @@ def simulate_uncertain(
     y0 = (theta0, thetadot0, theta_a0, thetadot_a0)
     saveat = diffrax.SaveAt(ts=ts, fn=loop.observe)
     sol, stats, wall = _timed_solve(loop, y0, t1, saveat, solver, ss, dt0, max_steps, progress)
-    V_err = decay_error(sol.ts, sol.ys["V"], controller.V.alpha)
-    V_tol = jnp.asarray(default_V_tol(getattr(ss, "rtol", rtol)) if V_tol is None else V_tol)
+    V_err, V_tol = _constraint_check(sol.ts, sol.ys["V"], controller, ss, rtol, V_tol)
     if throw:
-        raise_on_failure(sol.result, "The coupled nominal + actual solve")
-        if not bool(V_err <= V_tol):
-            raise SimulationError(
-                f"The coupled nominal + actual solve failed: {_constraint_message(V_err, V_tol)}."
-            )
+        _raise_on_failure(sol.result, V_err, V_tol, "The coupled nominal + actual solve")
     return UncertainResult(
         t=sol.ts, **sol.ys, stats=stats, result=sol.result, wall_time_s=wall, V_error=V_err,
         V_tol=V_tol,
