@@ -1,10 +1,11 @@
-"""Sweep throughput (samples/s) of `pendax.sweep` for chunk sizes 1 … 1024 and 1–2 devices,
+"""Sweep throughput (samples/s) of `pendax.sweep` for chunk sizes 64 … 1024 and 1–2 devices,
 against a SciPy BDF loop over the same uncertain problem (the coupled 40-state solve of
 `baselines.scipy_baselines.solve_uncertain`, one sample after another).
 
 pendax solves the nominal system once and integrates each sample's 20-state tracking error
-(`pendax/_sweeps.py`); the per-sample work is what is timed (compile excluded: each chunk size
-is compiled by a first call, then timed on a second).
+(`pendax/_sweeps.py`) through the one 64-lane program (`pendax._distributed.LANES`; a chunk
+is a run of such groups); the per-sample work is what is timed (compile excluded by a first
+call).
 """
 
 from __future__ import annotations
@@ -54,13 +55,13 @@ def run(quick: bool) -> list[dict]:
     from .baselines import scipy_baselines as sb
 
     t1 = 2.0 if quick else 25.0
-    chunks = [1, 8] if quick else [1, 8, 64, 256, 1024]
+    chunks = [64] if quick else [64, 256, 1024]
     case = px.paper_case("i")
     model = px.paper_uncertainty()
     recs = []
     rates = {}
     for c in chunks:
-        samples = max(c, 4 if quick else 16)
+        samples = c
         rate, wall, s = _pendax_rate(px, case, model, c, samples, t1)
         rates[c] = rate
         ok = s["succeeded"] == s["samples"] and s["within_bounds_fraction"] == 1.0

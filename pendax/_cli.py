@@ -297,11 +297,11 @@ def _sweep(args) -> int:
     out = prepare_folder(args.out, args.force) if lead else Path(args.out)
     case = px.paper_case(args.case)
     model = px.paper_uncertainty(case.p.n, args.halfwidth)
-    lanes, devices, n_chunks = sweep_plan(args.samples, args.chunk, jax.local_device_count())
-    per_chunk = lanes * devices
+    per, devices, n_chunks = sweep_plan(args.samples, args.chunk, jax.local_device_count())
+    per_chunk = per * devices
     log(
         f"sweep: {args.samples} samples, case ({args.case}), density 7850 ± {args.halfwidth} "
-        f"kg/m^3, seed {args.seed}; {n_chunks} chunk(s) of {lanes} lanes on each of "
+        f"kg/m^3, seed {args.seed}; {n_chunks} chunk(s) of {per} samples on each of "
         f"{devices} device(s), {jax.process_count()} process(es)"
     )
     log("sweep: nominal solve (dense output), then compiling the per-device program")
@@ -490,9 +490,9 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--halfwidth", type=_positive, default=150.0,
                    help="density uniform in 7850 ± this (kg/m^3), default 150")  # fmt: skip
     w.add_argument("--chunk", type=_count, default=None,
-                   help="lanes of the per-device program (default: 64, or for fewer samples the "
-                   "power of two at or above --samples); a sample's numbers can depend on it "
-                   "(summary.json 'lanes' records it), never on the device or process count")  # fmt: skip
+                   help="samples per device and chunk, the unit of progress (default 64); a "
+                   "sample's numbers never depend on it, nor on the sample, device or process "
+                   "count")  # fmt: skip
     w.add_argument("--no-figures", action="store_true", help="write no figures")
     w.add_argument("--distributed", choices=["off", "auto"], default="off",
                    help="auto: join a jax.distributed cluster detected from the environment "

@@ -1,14 +1,18 @@
 r"""Running one function over many samples on several devices and processes.
 
-A batch is split into fixed-size chunks; each chunk is split evenly over the local devices, every
-device running the same compiled single-device program (`jit(vmap(fn))` of a fixed lane count),
-and under `jax.distributed` the chunks are dealt round-robin to the processes and the results
-all-gathered. The last chunk is padded by repetition, so every program has the same shape and a
-sample's result does not depend on the sample count, the chunk, the device count or the process
-it ran on. It does depend on the lane count of the program: XLA compiles a `vmap` of another
-width differently, and the stiff error dynamics amplify the round-off (measured: 5e-7 relative
-in max |e_a| between widths 2 and 3). `sweep_plan` fixes the lane count from the settings and
-the sample count only, never from the devices.
+A batch is split into chunks; each chunk is split evenly over the local devices, and every
+device runs its share through *one* compiled single-device program, `jit(vmap(fn))` over
+exactly `LANES` items, group after group (the last group padded by repetition). Under
+`jax.distributed` the chunks are dealt round-robin to the processes and the results
+all-gathered. The program's width never changes, so a sample's result is bit-for-bit the same
+whatever the sample count, the chunk size, the device count or the process it ran on.
+
+Why one width: XLA compiles a `vmap` of another width apart, and its CPU code for the O(n)
+dynamics differs between widths (measured 7e-15 in $\ddot\theta$ between 8 and 64 lanes);
+the tracking-error solve amplifies that round-off (the step control near the start and
+through the A = 0 hand-over): 8 samples at 8 and at 64 lanes differed by 9e-5 in max |e_a|
+and 1e-3 in max |ė_a| (paper setting, seed 3). Inside a 64-lane program a sample's numbers do
+not depend on its lane (tested with the samples rotated); at 8 lanes they did (1e-3).
 """
 
 from __future__ import annotations
@@ -20,36 +24,37 @@ from concurrent.futures import ThreadPoolExecutor
 
 import equinox as eqx
 import jax
+import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["AUTO_LANES", "device_map", "process_chunks", "gather_chunks", "chunk_indices",
+__all__ = ["LANES", "device_map", "process_chunks", "gather_chunks", "chunk_indices",
            "sweep_plan"]  # fmt: skip
 
-AUTO_LANES = 64
+LANES = 64
+"""The width of the one compiled per-device program (items per `vmap`)."""
 
 
 def sweep_plan(samples: int, chunk_size: int | None, device_count: int) -> tuple[int, int, int]:
-    """`(lanes, devices, chunks)` for `samples` items: `lanes` per device (`chunk_size` when
-    given; `None` sizes it to the work: `AUTO_LANES`, or the power of two at or above `samples`
-    for a smaller batch, so 8 samples run 8 lanes, not 64, and 5 to 8 samples share one
-    program), the devices the batch fills (at most `device_count`), and the chunks of
-    `lanes * devices` items. The lane count never depends on `device_count`."""
+    """`(per_device, devices, chunks)` for `samples` items: `per_device` items per device and
+    chunk (`chunk_size`, default `LANES`), the devices the batch fills (at most
+    `device_count`), and the chunks of `per_device * devices` items. Neither changes a
+    sample's numbers (module docstring); the chunk is the unit of progress and streaming."""
     if not (isinstance(samples, int | np.integer) and samples > 0):
         raise ValueError(f"samples: must be a positive integer, got {samples!r}.")
     if chunk_size is None:
-        lanes = min(AUTO_LANES, 1 << (int(samples) - 1).bit_length())
+        per = LANES
     elif (
         isinstance(chunk_size, int | np.integer)
         and not isinstance(chunk_size, bool)
         and chunk_size > 0
     ):
-        lanes = int(chunk_size)
+        per = int(chunk_size)
     else:
         raise ValueError(
-            f"chunk_size: must be a positive integer or None (sized to the work), got {chunk_size!r}."
+            f"chunk_size: must be a positive integer or None ({LANES}), got {chunk_size!r}."
         )
-    devices = max(1, min(int(device_count), math.ceil(samples / lanes)))
-    return lanes, devices, math.ceil(samples / (lanes * devices))
+    devices = max(1, min(int(device_count), math.ceil(samples / per)))
+    return per, devices, math.ceil(samples / (per * devices))
 
 
 @functools.lru_cache(maxsize=16)
@@ -57,16 +62,28 @@ def _vmapped(fn: Callable) -> Callable:
     return eqx.filter_jit(jax.vmap(fn, in_axes=(None, 0)))
 
 
+def _groups(run: Callable, shared, part):
+    """`run` over `part` in groups of exactly `LANES` items (the last padded by repeating its
+    last item), concatenated and trimmed to `part`'s length."""
+    size = jax.tree_util.tree_leaves(part)[0].shape[0]
+    outs = []
+    for g in range(0, size, LANES):
+        idx = np.minimum(np.arange(g, g + LANES), size - 1)
+        outs.append(run(shared, jax.tree_util.tree_map(lambda x, idx=idx: x[idx], part)))
+    return jax.tree_util.tree_map(lambda *x: jnp.concatenate(x)[:size], *outs)
+
+
 def device_map(fn: Callable, devices: tuple) -> Callable:
     """`run(shared, batch)`: `fn(shared, item)` for every item of `batch` (a pytree with a
     leading axis, a multiple of `len(devices)`).
 
-    Every device runs the *same* single-device program — `jit(vmap(fn))` over its equal share of
-    the batch, dispatched from one thread per device so that the devices run concurrently — so
-    a lane's result is bit-for-bit what one device gives. (A `shard_map` over the devices is an
-    SPMD program that XLA compiles and fuses apart; its round-off, amplified by adaptive step
-    control, changed step counts and numbers at 1e-3 relative.) `fn` must be hashable: the
-    compiled program is cached on it.
+    Every device runs the *same* single-device program — `jit(vmap(fn))` over `LANES` items —
+    over its equal share of the batch, group after group, dispatched from one thread per
+    device so that the devices run concurrently: an item's result is bit-for-bit what one
+    device gives, whatever the batch. (A `shard_map` over the devices is an SPMD program that
+    XLA compiles and fuses apart; its round-off, amplified by adaptive step control, changed
+    step counts and numbers at 1e-3 relative.) `fn` must be hashable: the compiled program is
+    cached on it.
     """
     assert isinstance(fn, Hashable)
     run = _vmapped(fn)
@@ -82,7 +99,8 @@ def device_map(fn: Callable, devices: tuple) -> Callable:
 
         def on(i):
             put = lambda x: jax.device_put(x, devices[i]) if eqx.is_array(x) else x
-            out = run(jax.tree_util.tree_map(put, shared), jax.tree_util.tree_map(put, parts[i]))
+            out = _groups(run, jax.tree_util.tree_map(put, shared),
+                          jax.tree_util.tree_map(put, parts[i]))  # fmt: skip
             return jax.block_until_ready(out)
 
         if len(devices) == 1:

@@ -38,7 +38,14 @@ from jaxtyping import ArrayLike
 
 from ._closed_loop import TRACKING_STATS, NominalLoop, TrackingErrorLoop, solve_loop
 from ._control import LyapunovController, SlidingModeController
-from ._distributed import chunk_indices, device_map, gather_chunks, process_chunks, sweep_plan
+from ._distributed import (
+    LANES,
+    chunk_indices,
+    device_map,
+    gather_chunks,
+    process_chunks,
+    sweep_plan,
+)
 from ._pendulum import Pendulum
 from ._simulate import _check_controller, _check_tolerances, _state_vector
 from ._uncertainty import UncertaintyModel
@@ -396,17 +403,14 @@ def sweep_pendulums(
     """Simulate the batch `actuals` (a `Pendulum` whose arrays have a leading sample axis)
     against the nominal system; the engine behind `sweep`.
 
-    Each chunk holds `lanes` samples *per device* (the last chunk is padded by repeating its
-    last sample), and every device runs the same compiled single-device program of `lanes`
-    lanes (`pendax._distributed.device_map`), so a sample's draws, flags, step counts and
-    numbers are bit-for-bit the same on 1 or many devices and processes, and whatever the
-    sample count at a given lane count. `lanes` is `chunk_size`; by default (`None`) 64, or the
-    power of two at or above `samples` for a smaller sweep (`pendax._distributed.sweep_plan`):
-    a sample's numbers can depend on the lane count at round-off amplified by the step control
-    (XLA compiles another width apart; module docstring of `pendax._distributed`), so pass
-    `chunk_size` to fix it across sample counts; the result's `lanes` records it. A sweep
-    smaller than `lanes` × devices uses only as many devices as it fills. Under
-    `jax.distributed` each process runs every `process_count`-th chunk, and each round of
+    Each chunk holds `chunk_size` samples *per device* (default 64; the last chunk is padded by
+    repeating its last sample), and every device runs them through the one compiled program of
+    `pendax._distributed.LANES` lanes (`pendax._distributed.device_map`), so a sample's draws,
+    flags, step counts and numbers are bit-for-bit the same whatever the sample count, the chunk
+    size, the device count and the process count; the result's `lanes` records the program's
+    width. `chunk_size` is the unit of progress and streaming only. A sweep smaller than
+    `chunk_size` × devices uses only as many devices as it fills. Under `jax.distributed` each
+    process runs every `process_count`-th chunk, and each round of
     chunks is all-gathered. Failures (`throw=False` per sample) are counted and reported with
     their parameters. `callback(done, total, elapsed_s)` follows this process's chunks.
 
@@ -471,10 +475,10 @@ def _sweep(
     the samples of one chunk, `sink(SweepChunk)` takes its results; returns the wall time, the
     device count and the lane count."""
     devices = list(jax.local_devices() if devices is None else devices)
-    lanes, nd, n_chunks = sweep_plan(samples, chunk_size, len(devices))
+    per, nd, n_chunks = sweep_plan(samples, chunk_size, len(devices))
     _check_tolerances(rtol, atol, t1)
     devices = devices[:nd]
-    chunk = lanes * nd
+    chunk = per * nd
     theta0 = _state_vector("theta0", theta0, p.n)
     _check_controller(p, controller)
     theta_f = controller.V.theta_f
@@ -512,12 +516,12 @@ def _sweep(
             sink(_chunk(c, chunk, samples, {k: v[q] for k, v in got.items()}, smc))
     if bar is not None:
         bar.close()
-    return time.perf_counter() - t_start, nd, lanes
+    return time.perf_counter() - t_start, nd, LANES
 
 
 def _chunk(c: int, chunk: int, samples: int, out: dict, smc) -> SweepChunk:
-    """The `SweepChunk` of chunk `c` from its raw results `out` (`chunk` lanes, the padding
-    dropped)."""
+    """The `SweepChunk` of chunk `c` from its raw results `out` (`chunk` samples, the
+    padding dropped)."""
     size = min(chunk, samples - c * chunk)
     params = {k[len("param_") :]: v[:size] for k, v in out.items() if k.startswith("param_")}
     stats = {k: v[:size] for k, v in out.items() if not k.startswith("param_")}

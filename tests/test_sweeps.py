@@ -53,35 +53,19 @@ def _take(batch, i):
 
 
 def test_batch_equals_single_samples(small):
-    """A sample's numbers do not depend on the other samples of its chunk: exactly so in the
-    same lane; in another lane of the same program to round-off (XLA's CPU code for the O(n)
-    route is not the same in every lane of some widths: measured 1.5e-22 in max |e_a| between
-    lanes 0 and 4 of 5, 7e-12 relative; README, sweeps)."""
+    """A sample's numbers do not depend on the other samples of its chunk, nor on its lane:
+    the same 5 samples reversed, and each sample alone, give its bits."""
     case, model = small
     vals, actuals = model.sample(px_key(3), case.p, 5)
-    batch = px.sweep_pendulums(
-        case.p, case.controller, case.smc, case.theta0, actuals, t1=0.5, chunk_size=5
-    )
+    batch = px.sweep_pendulums(case.p, case.controller, case.smc, case.theta0, actuals, t1=0.5)
     others = jax.tree_util.tree_map(lambda x: x[::-1], actuals)  # the same samples, other lanes
-    rev = px.sweep_pendulums(case.p, case.controller, case.smc, case.theta0, others, t1=0.5,
-                             chunk_size=5)  # fmt: skip
-    for k in KEYS:  # the middle sample keeps its lane: bit for bit
-        np.testing.assert_array_equal(rev.stats[k][2], batch.stats[k][2], err_msg=k)
+    rev = px.sweep_pendulums(case.p, case.controller, case.smc, case.theta0, others, t1=0.5)
     for i in range(5):
-        one = px.sweep_pendulums(case.p, case.controller, case.smc, case.theta0, _take(actuals, i), t1=0.5,
-                                 chunk_size=5)  # fmt: skip
-        assert one.stats["steps"][0] == batch.stats["steps"][i]
-        for k in ("max_abs_e", "max_abs_edot", "max_norm_s"):  # atol of the error state: 1e-14
-            assert abs(one.stats[k][0] - batch.stats[k][i]) <= 1e-16, k
-        for k in ("peak_abs_Qu", "beta_required", "final_error"):
-            np.testing.assert_allclose(one.stats[k][0], batch.stats[k][i], rtol=1e-8, err_msg=k)
-    # a truly unbatched run (one lane) agrees to far below the error-state tolerance (atol 1e-14)
-    lone = px.sweep_pendulums(case.p, case.controller, case.smc, case.theta0, _take(actuals, 2), t1=0.5,
-                              chunk_size=1)  # fmt: skip
-    for k in ("max_abs_e", "max_abs_edot", "max_norm_s"):
-        assert abs(lone.stats[k][0] - batch.stats[k][2]) <= 1e-16, k
-    for k in ("beta_required", "final_error"):
-        np.testing.assert_allclose(lone.stats[k][0], batch.stats[k][2], rtol=1e-8, err_msg=k)
+        one = px.sweep_pendulums(case.p, case.controller, case.smc, case.theta0,
+                                 _take(actuals, i), t1=0.5, chunk_size=1)  # fmt: skip
+        for k in KEYS:
+            np.testing.assert_array_equal(rev.stats[k][4 - i], batch.stats[k][i], err_msg=k)
+            np.testing.assert_array_equal(one.stats[k][0], batch.stats[k][i], err_msg=k)
 
 
 def test_sweep_agrees_with_coupled_simulation(small):
@@ -229,37 +213,34 @@ def test_results_do_not_depend_on_devices_or_processes(tmp_path):
         np.testing.assert_array_equal(a[k], c[k], err_msg=k)
 
 
-def test_a_small_sweep_runs_as_many_lanes_as_it_needs(small, monkeypatch):
-    """By default the lane count follows the work (`sweep_plan`): 3 samples run one 4-lane
-    program, not 64 lanes, with the bits of an explicit `chunk_size=4`; an explicit
-    `chunk_size` is the lane count; the result and its summary record it."""
-    from pendax._distributed import sweep_plan
+def test_every_sweep_runs_one_program_width(small, monkeypatch):
+    """Whatever the sample count and `chunk_size`, every call runs the one program of `LANES`
+    lanes (the last group padded), so the bits do not depend on either; the result and its
+    summary record the width."""
+    from pendax import _distributed
+    from pendax._distributed import LANES, sweep_plan
 
     case, model = small
     widths = []
-    real = _sweeps.device_map
+    real = _distributed._vmapped(_sweeps._TrackOne(0.5, 1e-7, 1e-14, 20_000))
 
-    def spy(fn, devices):
-        run = real(fn, devices)
+    def spy(shared, batch):
+        widths.append(jax.tree_util.tree_leaves(batch)[0].shape[0])
+        return real(shared, batch)
 
-        def call(shared, batch):
-            widths.append(jax.tree_util.tree_leaves(batch)[0].shape[0])
-            return run(shared, batch)
-
-        return call
-
-    monkeypatch.setattr(_sweeps, "device_map", spy)
-    auto = _run(case, model, 3)
-    assert widths == [4] and auto.lanes == 4 and auto.summary()["lanes"] == 4
-    fixed = _run(case, model, 3, chunk_size=4)
-    for k in ("success", "within_bounds", *KEYS):
-        np.testing.assert_array_equal(auto.stats[k], fixed.stats[k], err_msg=k)
-    widths.clear()
-    assert _run(case, model, 3, chunk_size=6).lanes == 6 and widths == [6]
-    # (samples, chunk_size, device count) -> (lanes, devices, chunks)
-    plans = {(1, None, 1): (1, 1, 1), (5, None, 4): (8, 1, 1), (8, None, 1): (8, 1, 1),
-             (9, None, 2): (16, 1, 1), (64, None, 2): (64, 1, 1), (65, None, 2): (64, 2, 1),
-             (200, None, 2): (64, 2, 2), (7, 3, 2): (3, 2, 2), (7, 3, 8): (3, 3, 1)}  # fmt: skip
+    monkeypatch.setattr(_distributed, "_vmapped", lambda fn: spy)
+    runs = {c: _run(case, model, 3, chunk_size=c) for c in (None, 1, 2, 64)}
+    assert set(widths) == {LANES} and len(widths) == 1 + 3 + 2 + 1
+    assert all(r.lanes == LANES and r.summary()["lanes"] == LANES for r in runs.values())
+    big = _run(case, model, LANES + 3)  # two groups: the samples of the second in other lanes
+    for r in runs.values():
+        for k in ("success", "within_bounds", *KEYS):
+            np.testing.assert_array_equal(r.stats[k], runs[None].stats[k], err_msg=k)
+            np.testing.assert_array_equal(big.stats[k][:3], r.stats[k], err_msg=k)
+    # (samples, chunk_size, device count) -> (per device, devices, chunks)
+    plans = {(1, None, 1): (64, 1, 1), (5, None, 4): (64, 1, 1), (64, None, 2): (64, 1, 1),
+             (65, None, 2): (64, 2, 1), (200, None, 2): (64, 2, 2), (7, 3, 2): (3, 2, 2),
+             (7, 3, 8): (3, 3, 1)}  # fmt: skip
     assert {k: sweep_plan(*k) for k in plans} == plans
     for bad in (0, -1, True, 2.5, "8"):
         with pytest.raises(ValueError, match="chunk_size"):
@@ -290,18 +271,18 @@ def test_cli_sweep_does_not_depend_on_the_device_count_in_the_paper_setting(tmp_
     assert a.dtype == b.dtype and "steps" in a.dtype.names and len(a) == 80
     for k in a.dtype.names:
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
-    # 8 samples run 8 lanes, a program compiled apart: the same draws and verdicts, numbers up
-    # to the lane-count round-off the README states (seed 3: steps 10 %, max |e_a| 3e-3)
-    r3 = _cli_sweep(tmp_path / "eight", {}, samples=8)
+    # 8 samples in chunks of 8 (the same program, other calls): their bits in the 80-sample run
+    # (with the old per-width programs, 8 against 64 lanes: max |e_a| 9e-5 apart, |ė_a| 1e-3)
+    r3 = subprocess.run(
+        [sys.executable, "-m", "pendax._cli", "sweep", "--samples", "8", "--chunk", "8", "--seed",
+         "3", "--case", "i", "--no-figures", "--quiet", "--out", str(tmp_path / "eight")],
+        capture_output=True, text=True, timeout=900,
+    )  # fmt: skip
     assert r3.returncode == 0, r3.stderr[-2000:]
     c = np.load(tmp_path / "eight" / "samples.npy")
-    assert json.loads((tmp_path / "eight" / "summary.json").read_text())["lanes"] == 8
-    params = [k for k in a.dtype.names if k.startswith("param_")]
-    assert params and c.dtype == a.dtype
-    for k in (*params, "success", "within_bounds"):
+    assert c.dtype == a.dtype and len(c) == 8
+    for k in a.dtype.names:
         np.testing.assert_array_equal(c[k], a[k][:8], err_msg=k)
-    for k in KEYS:
-        np.testing.assert_allclose(c[k], a[k][:8], rtol=0.25 if k == "steps" else 2e-2, err_msg=k)
 
 
 def test_cli_sweep_runs_as_two_processes_from_the_command_line(tmp_path):
@@ -409,3 +390,19 @@ def test_peak_memory_does_not_grow_with_samples():
         assert r.returncode == 0, r.stderr[-2000:]
         rss[n] = int(r.stdout.split("MAXRSS")[-1])
     assert rss[256] <= 1.1 * rss[8], rss
+
+
+def test_a_sample_does_not_depend_on_its_lane_in_the_paper_setting():
+    """The paper's system (n = 10, 25 s, through the A = 0 hand-over): 8 samples, and the same
+    samples rotated by 5 lanes, give bit-identical numbers (the tracking-error solve amplifies
+    round-off, so any lane-dependent code would show: at 8-lane programs it moved max |e_a| by
+    1e-3)."""
+    case = px.paper_case("i")
+    _, acts = px.paper_uncertainty(case.p.n).sample(px_key(3), case.p, 8)
+    rot = jax.tree_util.tree_map(lambda x: jnp.roll(x, 5, axis=0), acts)
+    a, b = (
+        px.sweep_pendulums(case.p, case.controller, case.smc, case.theta0, x) for x in (acts, rot)
+    )
+    assert a.stats["success"].all()
+    for k in KEYS:
+        np.testing.assert_array_equal(np.roll(b.stats[k], -5), a.stats[k], err_msg=k)
