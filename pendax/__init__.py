@@ -21,6 +21,7 @@ from ._bodies import Body as Body
 from ._bodies import l_body as l_body
 from ._bodies import polygon_area_centroid_inertia as polygon_area_centroid_inertia
 from ._bodies import polygon_body as polygon_body
+from ._cache import enable_compilation_cache as enable_compilation_cache
 from ._chain import mass_matrix_product as mass_matrix_product
 from ._chain import mass_matrix_solve as mass_matrix_solve
 from ._closed_loop import CoupledLoop as CoupledLoop

@@ -431,6 +431,10 @@ def _common(sp, out_default: str) -> None:
     sp.add_argument("--force", action="store_true",
                     help="replace the results pendax wrote in --out before (nothing else there)")  # fmt: skip
     sp.add_argument("--quiet", action="store_true", help="no progress messages on stderr")
+    sp.add_argument("--no-cache", action="store_true",
+                    help="do not keep compiled programs for later runs (default: kept in "
+                    "PENDAX_CACHE_DIR or ~/.cache/pendax/xla; PENDAX_NO_CACHE=1 also turns it "
+                    "off)")  # fmt: skip
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -561,6 +565,10 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     _check_args(ap, args, argv)
     args.command_line = " ".join(["pendax", *argv])
+    if hasattr(args, "no_cache"):
+        from ._cache import enable_compilation_cache
+
+        enable_compilation_cache(off=args.no_cache)
     try:
         return args.func(args)
     except (ValueError, RuntimeError) as err:

@@ -1,6 +1,9 @@
 """`pendax reproduce` writes every promised file, and its summary agrees with its data."""
 
 import json
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -158,3 +161,28 @@ def test_sweep_writes_the_report(tmp_path, capsys, monkeypatch):
     with pytest.raises(SystemExit) as err:
         main(["sweep", "--samples", "0", "--out", str(out)])
     assert err.value.code == 2
+
+
+def test_the_compilation_cache_serves_a_second_run_and_changes_nothing(tmp_path):
+    """`pendax reproduce` keeps its compiled programs in PENDAX_CACHE_DIR: `--no-cache` writes
+    none, a first run writes them, a second adds none (every program came from the cache), and
+    all three summaries hold the same numbers."""
+    cache = tmp_path / "xla"
+    env = {**os.environ, "PENDAX_CACHE_DIR": str(cache)}
+
+    def run(out, *extra):
+        cmd = [sys.executable, "-m", "pendax._cli", "reproduce", "--case", "i", "--t1", "1.0",
+               "--no-figures", "--quiet", "--out", str(tmp_path / out), *extra]  # fmt: skip
+        r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)
+        assert r.returncode == 0, r.stderr[-2000:]
+        s = json.loads((tmp_path / out / "case_i" / "summary.json").read_text())
+        return {k: v for k, v in s.items() if k != "meta" and not k.endswith("time_s")}
+
+    off = run("off", "--no-cache")
+    assert not cache.exists() or not any(cache.iterdir())
+    first = run("first")
+    written = sorted(p.name for p in cache.iterdir())
+    assert written
+    second = run("second")
+    assert sorted(p.name for p in cache.iterdir()) == written
+    assert first == off and second == off
