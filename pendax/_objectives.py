@@ -77,12 +77,13 @@ OBJECTIVE_TERMS = ("effort", "peak", "settle", "terminal", "singular", "track", 
 
 UNCERTAIN_TERMS = ("track", "Qu")
 
-TUNE_RTOL, TUNE_ATOL = 1e-9, 1e-11
-"""The nominal tuning problem's default tolerances. The gradients go through frozen steps, and
-where the loop reaches A = 0 the torque falls by a factor ~5 within ~1e-4 s (the sliding
-guard's hand-over, `pendax._control`): at the paper's rtol 1e-7 the steps resolve that drop
-well enough for the objective but not for its gradient (effort: 4.5e-3 off central
-differences, case i, T = 3 s); from rtol 1e-9 it is within 5e-5, at about twice the steps."""
+TUNE_RTOL, TUNE_ATOL = 1e-10, 1e-12
+"""The nominal tuning problem's default tolerances. The gradients go through frozen steps
+(diffrax's step control is not differentiated), and where the loop reaches A = 0 the torque
+falls by a factor ~5 within ~1e-4 s (the sliding guard's hand-over, `pendax._control`): the
+steps resolve that drop well enough for the objective before they do for its gradient. Effort's
+∂/∂a1 against central differences, T = 3 s: case (i) 4.5e-3 at rtol 1e-7, 2e-5 at 1e-9; case
+(ii) 2.0e-4 at 1e-9, 2e-5 at 1e-10, 4e-6 at 1e-11 (406, 648 and 1,033 steps)."""
 
 
 class TuningProblem(eqx.Module):
@@ -137,7 +138,7 @@ def make_problem(
     `uncertain=True` solves the coupled nominal + actual system (Eqs. 46–47) with the paper's
     actual densities, or `p_actual`, or (`samples > 0`) a batch of `samples` random ones
     (`sample_actual_pendulums`, robust tuning: the objective is the batch mean). Defaults:
-    `TUNE_RTOL`/`TUNE_ATOL` (1e-9/1e-11) nominal, the paper's 1e-7/1e-10 uncertain. `checkpoints`
+    `TUNE_RTOL`/`TUNE_ATOL` (1e-10/1e-12) nominal, the paper's 1e-7/1e-10 uncertain. `checkpoints`
     (reverse mode): `"auto"` (one per step up to 4,096 for a single system, diffrax's
     logarithmic default for a batch), an integer, or None (diffrax's default).
     """

@@ -4,6 +4,7 @@ controller), every tolerance from 1e-3 to 1e-10 integrates in a few hundred step
 V0 e^{-αt}; a run whose constraint breaks says so; inconsistent input is refused first."""
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -180,7 +181,7 @@ def _fd(J, z, name, h):
 def test_gradients_through_the_hand_over_match_central_differences(t1):
     """Reverse-mode `value_and_grad` of every nominal term w.r.t. a1 and a12 against central
     differences (h = 1e-4 in z), n = 10, case (i), the paper's gains, the tuner's defaults
-    (rtol 1e-9); both horizons cross t* = 0.65 s. Measured: effort 2e-5 (3 s) and 1e-5 (25 s),
+    (rtol 1e-10); both horizons cross t* = 0.65 s. Measured at rtol 1e-9: effort 2e-5 (3 s), 1e-5 (25 s),
     the others ≤ 5e-6; settle's ∂/∂a1 is ~4e-7 against |J| = 53 (FD noise), hence the abs."""
     from pendax._gains import GainMap
     from pendax._objectives import make_objective, make_problem, value_and_grad
@@ -197,3 +198,53 @@ def test_gradients_through_the_hand_over_match_central_differences(t1):
             fd = _fd(J, z, name, 1e-4)
             tol = 1e-6 * abs(float(val)) + 1e-12
             assert float(g[name]) == pytest.approx(fd, rel=1e-4, abs=tol), (term, name)
+
+
+@pytest.mark.parametrize("case", ["ii", "iii"])
+def test_gradients_agree_in_every_mode_and_with_differences(case):
+    """Cases (ii) and (iii), n = 10, T = 3 s (through the hand-over), at the paper's gains and
+    at random feasible ones: reverse mode of every nominal term against central differences
+    w.r.t. a1, a2 and a12 (≤ 1e-4 relative); for their sum, reverse mode under `jit`, traced
+    without an outer `jit` and forward mode agree to the same 1e-4. Each route is its own
+    compiled program: the values differ in the last digits (7e-12), the adaptive steps with
+    them, and a gradient through frozen steps moves with the steps at the level it is off
+    central differences (measured, ∂/∂a1: eager 9e-6 and forward 1.3e-5 off `jit` in case
+    (ii), 1e-8 and 4e-7 in case (iii)), so 1e-8 between routes is not to be had."""
+    from pendax._gains import GainMap
+    from pendax._objectives import (
+        _full_weights,
+        _objective,
+        make_objective,
+        make_problem,
+        value_and_grad,
+    )
+
+    names = ("a1", "a2", "a12")
+    terms = ("effort", "peak", "settle", "terminal", "singular")
+    rev = make_problem(case, 10, 3.0)
+    fwd = make_problem(case, 10, 3.0, mode="forward")
+    gm = GainMap()
+    rng = np.random.default_rng(5)
+    a1, a2 = rng.uniform(0.6, 1.6, 2)
+    draws = [dict(a1=1.0, a2=1.0, a12=0.5), dict(a1=a1, a2=a2, a12=0.6 * np.sqrt(a1 * a2))]
+    for g0 in draws:
+        z = {k: jnp.asarray(v) for k, v in gm.to_z(g0).items()}
+        for term in terms:
+            (val, aux), g = value_and_grad(rev, {term: 1.0}, gm)(z)
+            assert bool(aux["ok"])
+            J = make_objective(rev, {term: 1.0}, gm)
+            for name in names:
+                fd = _fd(J, z, name, 1e-4)
+                tol = 1e-6 * abs(float(val)) + 1e-12
+                assert float(g[name]) == pytest.approx(fd, rel=1e-4, abs=tol), (term, name, g0)
+        every = {t: 1.0 for t in terms}
+        (val, _), g_rev = value_and_grad(rev, every, gm)(z)
+        (val_f, _), g_fwd = value_and_grad(fwd, every, gm, names=names)(z)
+        w, sc = _full_weights(rev, every, None)
+        eager = lambda zz, w=w, sc=sc: _objective(zz, rev, gm, w, sc, None)
+        (val_e, _), g_eag = jax.value_and_grad(eager, has_aux=True)(z)
+        assert float(val_f) == pytest.approx(float(val), rel=1e-10)  # programs compiled apart
+        assert float(val_e) == pytest.approx(float(val), rel=1e-10)
+        for name in names:
+            assert float(g_eag[name]) == pytest.approx(float(g_rev[name]), rel=1e-4), name
+            assert float(g_fwd[name]) == pytest.approx(float(g_rev[name]), rel=1e-4), name
