@@ -5,14 +5,9 @@ changes: every array pendax makes is float64. The paper's tolerances (rtol 1e-7,
 and the sliding-mode gain beta/eps = 1e9 are beyond float32.
 """
 
-from importlib.metadata import PackageNotFoundError, version
-
 import jax
 
-try:
-    __version__ = version("pendax")
-except PackageNotFoundError:  # a source tree that was not installed
-    __version__ = "0.1.0+unknown"
+from ._version import __version__ as __version__
 
 jax.config.update("jax_enable_x64", True)
 
@@ -33,19 +28,19 @@ from ._control import ControlDiagnostics as ControlDiagnostics
 from ._control import LyapunovController as LyapunovController
 from ._control import SlidingModeController as SlidingModeController
 from ._control import fundamental_control as fundamental_control
+from ._damping import cubic_damping as cubic_damping
+from ._damping import damping_forces as damping_forces
+from ._damping import damping_matrix as damping_matrix
+from ._damping import dissipation_rate as dissipation_rate
+from ._damping import hinge_torques as hinge_torques
 from ._dynamics import CHAIN_MIN_N as CHAIN_MIN_N
 from ._dynamics import cm_positions as cm_positions
 from ._dynamics import coriolis_matrix as coriolis_matrix
-from ._dynamics import cubic_damping as cubic_damping
-from ._dynamics import damping_forces as damping_forces
-from ._dynamics import damping_matrix as damping_matrix
-from ._dynamics import dissipation_rate as dissipation_rate
 from ._dynamics import energy as energy
 from ._dynamics import forward_dynamics as forward_dynamics
 from ._dynamics import generalized_forces as generalized_forces
 from ._dynamics import gravity_forces as gravity_forces
 from ._dynamics import hinge_positions as hinge_positions
-from ._dynamics import hinge_torques as hinge_torques
 from ._dynamics import kinetic_energy as kinetic_energy
 from ._dynamics import mass_matrix as mass_matrix
 from ._dynamics import potential_energy as potential_energy

@@ -40,8 +40,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
-from ._dynamics import _mbar, damping_forces
-from ._pendulum import Pendulum
+from ._damping import damping_forces
+from ._pendulum import Pendulum, _mbar
 
 __all__ = ["mass_matrix_solve", "mass_matrix_product", "generalized_forces", "forward_dynamics"]
 
@@ -186,7 +186,7 @@ def generalized_forces(
     r"""$Q = -\{S[\dot\theta]^2 + C\dot\theta + D + F\}$ (Eqs. 7, 8, 26–29) in $O(n)$.
 
     $S[\dot\theta]^2$ by prefix sums ($s_{ij} = u_i^\perp\cdot r_j$, $i<j$, skew); damping
-    $C\dot\theta + D$ is `pendax._dynamics.damping_forces`; gravity is $F = g\,r_y$, Eq. (8)
+    $C\dot\theta + D$ is `pendax._damping.damping_forces`; gravity is $F = g\,r_y$, Eq. (8)
     read off the generators (equal to `gravity_forces`, without its extra transcendentals).
     """
     theta = jnp.asarray(theta, dtype=jnp.float64)

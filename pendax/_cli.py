@@ -438,7 +438,7 @@ def _common(sp, out_default: str) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from . import __version__
+    from ._version import __version__
 
     ap = argparse.ArgumentParser(prog="pendax", description=__doc__)
     ap.add_argument("--version", action="version", version=f"pendax {__version__}")

@@ -55,6 +55,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
+from . import _chain
 from ._dynamics import generalized_forces, mass_matrix, spd_solve, use_chain
 from ._lyapunov import AbstractLyapunov, _safe_ratio, lyapunov_constraint
 from ._pendulum import Pendulum, _concrete
@@ -300,8 +301,6 @@ class LyapunovController(eqx.Module):
         r"""Eq. (36) in O(n): one chain solve $M^{-1}[Q, A^T]$ and, by linearity,
         $\ddot\theta = M^{-1}(Q + Q^C) = z + W\lambda\ (+\,\sigma(g - z))$ with no second
         solve; the exact guard's $M(g - z)$ is `_chain` `mass_matrix_product`."""
-        from . import _chain  # lazily: _chain imports pendax._dynamics
-
         gen = _chain._generators(p, theta)
         Q = _chain._forces(p, thetadot, gen)
         v = self.V(theta, thetadot)

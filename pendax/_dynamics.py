@@ -15,23 +15,20 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
-from ._pendulum import Pendulum
+from . import _chain
+from ._damping import damping_forces
+from ._pendulum import Pendulum, _mbar
 
 __all__ = [
     "mass_matrix",
     "coriolis_matrix",
     "gravity_forces",
-    "damping_matrix",
-    "cubic_damping",
-    "damping_forces",
-    "hinge_torques",
     "generalized_forces",
     "forward_dynamics",
     "spd_solve",
     "kinetic_energy",
     "potential_energy",
     "energy",
-    "dissipation_rate",
     "CHAIN_MIN_N",
     "METHODS",
     "hinge_positions",
@@ -58,11 +55,6 @@ def use_chain(n: int, method: str = "auto") -> bool:
     if method not in METHODS:
         raise ValueError(f"method: must be one of {METHODS}, got {method!r}.")
     return method == "chain" or (method == "auto" and n >= CHAIN_MIN_N)
-
-
-def _mbar(m: Array) -> Array:
-    r"""$\bar m_i = \sum_{k>i} m_k$ (Eq. 6), $\bar m_n = 0$."""
-    return jnp.cumsum(m[::-1])[::-1] - m
 
 
 def _pair_terms(p: Pendulum, theta: Array, kind: str) -> Array:
@@ -116,52 +108,6 @@ def gravity_forces(p: Pendulum, theta: Float[ArrayLike, " n"]) -> Float[Array, "
 
 
 @jax.jit
-def damping_matrix(p: Pendulum) -> Float[Array, "n n"]:
-    r"""Linear damping matrix $C$, Eq. (26): tridiagonal, $c_{ii} = \hat c_i + \hat c_{i+1}$,
-    $c_{i,i+1} = c_{i+1,i} = -\hat c_{i+1}$, $\hat c_{n+1} = 0$."""
-    c_next = jnp.concatenate([p.c_hat[1:], jnp.zeros(1)])
-    off = -p.c_hat[1:]
-    return jnp.diag(p.c_hat + c_next) + jnp.diag(off, 1) + jnp.diag(off, -1)
-
-
-def _relative_rates(thetadot: Array) -> Array:
-    return thetadot - jnp.concatenate([jnp.zeros(1), thetadot[:-1]])
-
-
-def _hinge_to_generalized(t: Array) -> Array:
-    """Virtual work of hinge torques $t_i$ (hinge $i$ between bodies $i-1$ and $i$): $t_i - t_{i+1}$."""
-    return t - jnp.concatenate([t[1:], jnp.zeros(1)])
-
-
-@jax.jit
-def cubic_damping(p: Pendulum, thetadot: Float[ArrayLike, " n"]) -> Float[Array, " n"]:
-    r"""Cubic damping vector $D(\dot\theta)$, Eq. (27):
-    $d_i = \hat d_i(\dot\theta_i - \dot\theta_{i-1})^3 - \hat d_{i+1}(\dot\theta_{i+1} - \dot\theta_i)^3$."""
-    w = _relative_rates(jnp.asarray(thetadot, dtype=jnp.float64))
-    return _hinge_to_generalized(p.d_hat * w**3)
-
-
-@jax.jit
-def hinge_torques(p: Pendulum, thetadot: Float[ArrayLike, " n"]) -> Float[Array, " n"]:
-    r"""Dissipative torque at each hinge, Eq. (24): $\hat c_i\Delta\omega_i + \hat d_i\Delta\omega_i^3$."""
-    w = _relative_rates(jnp.asarray(thetadot, dtype=jnp.float64))
-    return p.c_hat * w + p.d_hat * w**3
-
-
-@jax.jit
-def damping_forces(p: Pendulum, thetadot: Float[ArrayLike, " n"]) -> Float[Array, " n"]:
-    r"""Generalised damping force $C\dot\theta + D(\dot\theta)$ (Eqs. 25–27)."""
-    return _hinge_to_generalized(hinge_torques(p, thetadot))
-
-
-@jax.jit
-def dissipation_rate(p: Pendulum, thetadot: Float[ArrayLike, " n"]) -> Float[Array, ""]:
-    r"""Power dissipated in the hinges, $\sum_i(\hat c_i\Delta\omega_i^2 + \hat d_i\Delta\omega_i^4) \ge 0$."""
-    w = _relative_rates(jnp.asarray(thetadot, dtype=jnp.float64))
-    return jnp.sum(p.c_hat * w**2 + p.d_hat * w**4)
-
-
-@jax.jit
 def generalized_forces(
     p: Pendulum, theta: Float[ArrayLike, " n"], thetadot: Float[ArrayLike, " n"]
 ) -> Float[Array, " n"]:
@@ -211,8 +157,6 @@ def forward_dynamics(
     """
     theta = jnp.asarray(theta, dtype=jnp.float64)
     if use_chain(theta.shape[-1], method):
-        from . import _chain  # lazily: _chain imports this module
-
         return _chain.forward_dynamics(p, theta, thetadot, tau)
     q = generalized_forces(p, theta, thetadot)
     if tau is not None:

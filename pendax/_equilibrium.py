@@ -6,8 +6,8 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._dynamics import _mbar, gravity_forces
-from ._pendulum import Pendulum
+from ._dynamics import gravity_forces
+from ._pendulum import Pendulum, _mbar
 
 __all__ = ["static_equilibrium", "equilibrium_stiffness"]
 

@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ._version import __version__
+
 __all__ = [
     "MANIFEST", "prepare_folder", "write_atomic", "write_json", "stream_records", "run_metadata",
 ]  # fmt: skip
@@ -170,8 +172,6 @@ def _commit() -> str | None:
 def run_metadata(units: dict[str, str], command: str | None = None) -> dict:
     """What produced a results file: pendax version and commit, the `command` line (default
     this process's), a UTC timestamp, and the `units` of its quantities."""
-    from . import __version__
-
     return {
         "pendax_version": __version__,
         "pendax_commit": _commit(),

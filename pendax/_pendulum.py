@@ -187,3 +187,8 @@ def paper_pendulum(
     if densities is not None:
         p = p.with_densities(densities, PAPER_DENSITY)
     return p
+
+
+def _mbar(m: Array) -> Array:
+    r"""$\bar m_i = \sum_{k>i} m_k$ (Eq. 6), $\bar m_n = 0$."""
+    return jnp.cumsum(m[::-1])[::-1] - m
