@@ -16,6 +16,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import jax
+
 __all__ = ["cache_dir", "enable_compilation_cache"]
 
 MIN_COMPILE_TIME_S = 0.2
@@ -39,8 +41,6 @@ def enable_compilation_cache(
     every persistent cache off instead (JAX's own `JAX_COMPILATION_CACHE_DIR` included) and
     returns None; also None, caching nothing and failing nothing, if the folder cannot be
     created."""
-    import jax
-
     if off or os.environ.get("PENDAX_NO_CACHE", "") not in ("", "0"):
         jax.config.update("jax_enable_compilation_cache", False)
         return None

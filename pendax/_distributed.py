@@ -26,6 +26,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.experimental import multihost_utils
 
 __all__ = ["LANES", "device_map", "process_chunks", "gather_chunks", "chunk_indices",
            "sweep_plan"]  # fmt: skip
@@ -129,8 +130,6 @@ def gather_chunks(mine: dict[str, np.ndarray], n_chunks: int) -> dict[str, np.nd
     pcount = jax.process_count()
     if pcount == 1:
         return mine
-    from jax.experimental import multihost_utils
-
     per_proc = int(math.ceil(n_chunks / pcount))
     have = len(next(iter(mine.values())))
     padded = {

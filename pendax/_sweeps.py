@@ -35,6 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import ArrayLike
+from tqdm.auto import tqdm
 
 from ._closed_loop import TRACKING_STATS, NominalLoop, TrackingErrorLoop, solve_loop
 from ._control import LyapunovController, SlidingModeController
@@ -498,8 +499,6 @@ def _sweep(
 
     bar = None
     if progress:
-        from tqdm.auto import tqdm
-
         bar = tqdm(total=len(mine) * chunk, unit="sample", desc="sweep")
     # round r: process q runs chunk r * pcount + q; a process without one in the last round
     # recomputes the last chunk as its stand-in in the all-gather (it would wait there anyway)
