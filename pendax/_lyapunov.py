@@ -155,6 +155,12 @@ class QuadraticLyapunov(AbstractLyapunov):
             )
         if c2 is not None and not c2 > 0:
             raise ValueError(f"a2: must be positive, got {c2}.")
+        if alpha is None and c12 is not None and not c12 > 0:
+            raise ValueError(
+                f"a12: must be positive, got a12 = {c12}: the default decay rate is "
+                "alpha = 2*a12/a2, and any alpha must satisfy 0 < alpha <= 2*a12/a2 (the "
+                "consistency condition of Sect. 3.2)."
+            )
         self.a1, self.a2, self.a12, self.theta_f = a1, a2, a12, theta_f
         self.alpha = _check_alpha(2.0 * a12 / a2 if alpha is None else alpha)
 
@@ -256,7 +262,13 @@ class CustomLyapunov(AbstractLyapunov):
             if self.params is None
             else self.fn(theta, thetadot, self.params)
         )
-        return jnp.asarray(v, dtype=jnp.float64).reshape(())
+        v = jnp.asarray(v, dtype=jnp.float64)
+        if v.size != 1:
+            raise ValueError(
+                f"controller.V: must return a scalar, got an array of shape {v.shape} (a "
+                "Lyapunov function is one number per state: sum the terms of a vector)."
+            )
+        return v.reshape(())
 
 
 def lyapunov_constraint(

@@ -110,8 +110,15 @@ def _raise_on_failure(result, V_err, V_tol, what) -> None:
 
 
 def _check_V_start(controller, theta0, thetadot0) -> None:
-    """V must be positive at the start (a Lyapunov function; `ValueError` otherwise)."""
-    v = float(controller.V(theta0, thetadot0))
+    """V must be a scalar, positive at the start (a Lyapunov function; `ValueError`
+    otherwise)."""
+    v = jnp.asarray(controller.V(theta0, thetadot0))
+    if v.shape != ():
+        raise ValueError(
+            f"controller.V: must return a scalar, got an array of shape {v.shape} at the start "
+            "state (a Lyapunov function is one number per state: sum the terms of a vector)."
+        )
+    v = float(v)
     if not (np.isfinite(v) and v > 0):
         raise ValueError(
             f"controller.V: must be positive at the start state, got V(theta0, thetadot0) = {v} "

@@ -445,6 +445,11 @@ def _run(p, controller, smc, theta0, samples, draw, sink=None, **kwargs):
     """`_sweep` into `sink` and its `SweepStats`, or, without a sink, into a `SweepResult`."""
     if sink is not None and not callable(sink):
         raise ValueError(f"sink: must be callable (it receives each SweepChunk), got {sink!r}.")
+    if not isinstance(smc, SlidingModeController):
+        raise ValueError(
+            f"smc: must be a SlidingModeController (the add-on of Sect. 4 that each actual "
+            f"system runs, and whose Eq. (45) bounds the sweep checks), got {type(smc).__name__}."
+        )
     bounds = dict(bound_e=float(smc.bound_e), bound_edot=float(smc.bound_edot),
                   beta=float(smc.beta), eps=float(smc.eps))  # fmt: skip
     if sink is None:

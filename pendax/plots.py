@@ -105,9 +105,16 @@ def plot_torques(t, Q, title="Control torques", path=None, sym="Q^C", groups=GRO
                        symmetric=True)  # fmt: skip
 
 
-def plot_errors(t, theta, theta_final, bodies=(1, 5, 10), title="Errors", path=None):
+def default_bodies(n: int) -> list[int]:
+    """The bodies a line plot shows by default: the first, the middle and the last (1, 5, 10
+    for the paper's ten; 1, 2, 4 for four)."""
+    return sorted({1, (n + 1) // 2, n})
+
+
+def plot_errors(t, theta, theta_final, bodies=None, title="Errors", path=None):
     """Errors $e_i = \theta_i - \theta_i^{final}$ in degrees with a 20–25 s inset (Figs. 5a, 8a,
-    11a), of the `bodies` that exist; n > 10: a colour map over body index and t."""
+    11a), of the `bodies` that exist (default `default_bodies(n)`); n > 10: a colour map over
+    body index and t."""
     t = np.asarray(t)
     e = np.degrees(np.asarray(theta) - np.asarray(theta_final))
     if e.shape[1] > MAX_LINES:
@@ -115,6 +122,7 @@ def plot_errors(t, theta, theta_final, bodies=(1, 5, 10), title="Errors", path=N
         _body_map(ax, t, e, "$e$: error (deg)", "RdBu_r", True)
         ax.set_title(title)
         return _save(fig, path)
+    bodies = default_bodies(e.shape[1]) if bodies is None else bodies
     bodies = [i for i in bodies if i <= e.shape[1]] or list(range(1, e.shape[1] + 1))
     fig, ax = plt.subplots(figsize=(6.5, 4))
     for i in bodies:
@@ -248,11 +256,11 @@ def plot_singular_manifold(
     return _save(fig, path)
 
 
-def plot_tracking(
-    t, e, edot, bound_e, bound_edot, bodies=(1, 5, 10), title="Tracking errors", path=None
-):
-    """$e_{a,i}$ and $\\dot e_{a,i}$ of bodies 1, 5, 10 against the Eq. (45) bounds (Figs. 14, 17, 21)."""
+def plot_tracking(t, e, edot, bound_e, bound_edot, bodies=None, title="Tracking errors", path=None):
+    """$e_{a,i}$ and $\\dot e_{a,i}$ of the `bodies` (default `default_bodies(n)`: 1, 5, 10 for
+    the paper's ten) against the Eq. (45) bounds (Figs. 14, 17, 21)."""
     t, e, edot = np.asarray(t), np.asarray(e), np.asarray(edot)
+    bodies = default_bodies(e.shape[1]) if bodies is None else bodies
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
     for ax, y, bnd, name in (
         (axes[0], e, bound_e, "e_{a,%d}"),

@@ -1,6 +1,7 @@
 """The figures a user opens: every axis labelled, counts on integer ticks."""
 
 import numpy as np
+import pytest
 
 import pendax as px
 from pendax import plots
@@ -38,3 +39,20 @@ def test_sweep_histograms_count_on_integer_ticks():
     for ax in fig.axes:
         ticks = ax.get_yticks()
         np.testing.assert_array_equal(ticks, np.round(ticks))
+
+
+@pytest.mark.parametrize("n, shown", [(1, [1]), (4, [1, 2, 4]), (10, [1, 5, 10]), (7, [1, 4, 7])])
+def test_line_plots_show_the_first_middle_and_last_body_by_default(n, shown):
+    """`plot_errors` and `plot_tracking` follow n (the first, the middle and the last body),
+    not the paper's bodies 1, 5, 10 (for n = 4 those drew body 1 alone)."""
+    from pendax import plots
+
+    t = np.linspace(0.0, 3.0, 30)
+    y = np.sin(np.outer(t, np.arange(1, n + 1)))
+    fig = plots.plot_errors(t, y, np.zeros(n))
+    assert [ln.get_label() for ln in fig.axes[0].get_lines()] == [f"$e_{{{i}}}$" for i in shown]
+    plots.plt.close(fig)
+    fig = plots.plot_tracking(t, 1e-6 * y, 1e-5 * y, 1e-5, 2e-4)
+    labels = [ln.get_label() for ln in fig.axes[0].get_lines()]
+    assert labels[: len(shown)] == [f"$e_{{a,{i}}}$" for i in shown]
+    plots.plt.close(fig)

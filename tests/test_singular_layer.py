@@ -139,6 +139,8 @@ def test_a_broken_constraint_is_reported_and_raised():
 
 
 def test_inconsistent_alpha_and_non_positive_V_are_refused_before_compute():
+    """... and a V that is not a scalar, a12 <= 0 (named, not as the alpha it implies), and a
+    sweep without its sliding-mode add-on: `ValueError`s naming the argument, before compute."""
     pc = px.paper_case("i")
     V = px.QuadraticLyapunov(np.pi, a1=2.0, a2=1.0, a12=0.8, alpha=3.2, n=10)
     with pytest.raises(ValueError, match="consistency condition"):
@@ -151,6 +153,13 @@ def test_inconsistent_alpha_and_non_positive_V_are_refused_before_compute():
     neg = px.CustomLyapunov(lambda th, thd: -(th @ th) - thd @ thd - 1.0, alpha=1.0)
     with pytest.raises(ValueError, match="positive at the start"):
         px.simulate(pc.p, px.LyapunovController(neg), pc.theta0)
+    vec = px.CustomLyapunov(lambda th, thd: th**2 + thd**2 + 1.0, alpha=1.0)
+    with pytest.raises(ValueError, match="must return a scalar, got an array of shape"):
+        px.simulate(pc.p, px.LyapunovController(vec), pc.theta0)
+    with pytest.raises(ValueError, match=r"a12: must be positive, got a12 = -0.5"):
+        px.QuadraticLyapunov(np.pi, a1=1.0, a2=1.0, a12=-0.5, n=10)
+    with pytest.raises(ValueError, match="smc: must be a SlidingModeController"):
+        px.sweep(pc.p, pc.controller, None, pc.theta0, px.paper_uncertainty(), 2)
 
 
 def test_slide_parameters_are_checked_and_traced():
