@@ -275,6 +275,9 @@ def _init_distributed(args) -> None:
     import jax
 
     jax.config.update("jax_cpu_collectives_implementation", "gloo")  # CPU hosts; GPUs ignore it
+    # a program with CPU collectives loaded from the persistent cache aborted in the all-gather
+    # (jaxlib 0.12.0.1, gloo): a cluster compiles afresh
+    jax.config.update("jax_enable_compilation_cache", False)
     if explicit:
         jax.distributed.initialize(
             coordinator_address=args.coordinator, num_processes=args.num_processes,

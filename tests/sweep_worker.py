@@ -10,6 +10,8 @@ import jax
 if len(sys.argv) > 2:
     pid, nproc, port = int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    # a cached CPU-collectives program aborted in the all-gather: no persistent cache here
+    jax.config.update("jax_enable_compilation_cache", False)
     jax.distributed.initialize(
         coordinator_address=f"127.0.0.1:{port}", num_processes=nproc, process_id=pid
     )
