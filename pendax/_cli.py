@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ._cache import enable_compilation_cache
 from ._control import GUARDS
 from ._outputs import prepare_folder, run_metadata, stream_records, write_atomic, write_json
 
@@ -277,7 +278,7 @@ def _init_distributed(args) -> None:
     jax.config.update("jax_cpu_collectives_implementation", "gloo")  # CPU hosts; GPUs ignore it
     # a program with CPU collectives loaded from the persistent cache aborted in the all-gather
     # (jaxlib 0.12.0.1, gloo): a cluster compiles afresh
-    jax.config.update("jax_enable_compilation_cache", False)
+    enable_compilation_cache(off=True)
     if explicit:
         jax.distributed.initialize(
             coordinator_address=args.coordinator, num_processes=args.num_processes,
@@ -569,8 +570,6 @@ def main(argv: list[str] | None = None) -> int:
     _check_args(ap, args, argv)
     args.command_line = " ".join(["pendax", *argv])
     if hasattr(args, "no_cache"):
-        from ._cache import enable_compilation_cache
-
         enable_compilation_cache(off=args.no_cache)
     try:
         return args.func(args)

@@ -69,7 +69,7 @@ def _groups(run: Callable, shared, part):
     size = jax.tree_util.tree_leaves(part)[0].shape[0]
     outs = []
     for g in range(0, size, LANES):
-        idx = np.minimum(np.arange(g, g + LANES), size - 1)
+        idx = chunk_indices(g // LANES, LANES, size)
         outs.append(run(shared, jax.tree_util.tree_map(lambda x, idx=idx: x[idx], part)))
     return jax.tree_util.tree_map(lambda *x: jnp.concatenate(x)[:size], *outs)
 

@@ -87,6 +87,17 @@ def _safe_ratio(num: Array, den: Array) -> Array:
 _FLOOR = 1e5 * float(np.finfo(np.float64).eps)  # QuadraticLyapunov.sliding_motion
 
 
+def scalar_value(v) -> Array:
+    """`v` as a float64 scalar, or a `ValueError`: a V must return one number per state."""
+    v = jnp.asarray(v, dtype=jnp.float64)
+    if v.size != 1:
+        raise ValueError(
+            f"controller.V: must return a scalar, got an array of shape {v.shape} (a "
+            "Lyapunov function is one number per state: sum the terms of a vector)."
+        )
+    return v.reshape(())
+
+
 def _check_alpha(alpha) -> Array:
     alpha = jnp.asarray(alpha, dtype=jnp.float64)
     if alpha.shape != ():
@@ -262,13 +273,7 @@ class CustomLyapunov(AbstractLyapunov):
             if self.params is None
             else self.fn(theta, thetadot, self.params)
         )
-        v = jnp.asarray(v, dtype=jnp.float64)
-        if v.size != 1:
-            raise ValueError(
-                f"controller.V: must return a scalar, got an array of shape {v.shape} (a "
-                "Lyapunov function is one number per state: sum the terms of a vector)."
-            )
-        return v.reshape(())
+        return scalar_value(v)
 
 
 def lyapunov_constraint(

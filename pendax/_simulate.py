@@ -26,6 +26,7 @@ from ._closed_loop import (
     solver_stats,
 )
 from ._control import LyapunovController, SlidingModeController
+from ._lyapunov import scalar_value
 from ._pendulum import Pendulum
 from ._solver import Rodas5P
 
@@ -112,13 +113,7 @@ def _raise_on_failure(result, V_err, V_tol, what) -> None:
 def _check_V_start(controller, theta0, thetadot0) -> None:
     """V must be a scalar, positive at the start (a Lyapunov function; `ValueError`
     otherwise)."""
-    v = jnp.asarray(controller.V(theta0, thetadot0))
-    if v.shape != ():
-        raise ValueError(
-            f"controller.V: must return a scalar, got an array of shape {v.shape} at the start "
-            "state (a Lyapunov function is one number per state: sum the terms of a vector)."
-        )
-    v = float(v)
+    v = float(scalar_value(controller.V(theta0, thetadot0)))
     if not (np.isfinite(v) and v > 0):
         raise ValueError(
             f"controller.V: must be positive at the start state, got V(theta0, thetadot0) = {v} "
