@@ -2,7 +2,8 @@ r"""Hinge damping of the chain (Sect. 2, Eqs. 24–27): linear $C\dot\theta$ and
 $D(\dot\theta)$ from the relative rates $\Delta\omega_i = \dot\theta_i - \dot\theta_{i-1}$ at the
 hinges, and the power they dissipate.
 
-Pure, jitted, one pendulum and one state; batch with `jax.vmap`. Used by both routes of the
+Pure, jitted, one pendulum and one state; batch with `jax.vmap` (`dissipation_rate` also
+takes a batch of rates `(..., n)` itself). Used by both routes of the
 dynamics (`pendax._dynamics`, `pendax._chain`).
 """
 
@@ -12,7 +13,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
-from ._pendulum import Pendulum
+from ._pendulum import Pendulum, over_states
 
 __all__ = ["damping_matrix", "cubic_damping", "hinge_torques", "damping_forces", "dissipation_rate"]
 
@@ -57,7 +58,9 @@ def damping_forces(p: Pendulum, thetadot: Float[ArrayLike, " n"]) -> Float[Array
 
 
 @jax.jit
+@over_states
 def dissipation_rate(p: Pendulum, thetadot: Float[ArrayLike, " n"]) -> Float[Array, ""]:
-    r"""Power dissipated in the hinges, $\sum_i(\hat c_i\Delta\omega_i^2 + \hat d_i\Delta\omega_i^4) \ge 0$."""
+    r"""Power dissipated in the hinges, $\sum_i(\hat c_i\Delta\omega_i^2 + \hat d_i\Delta\omega_i^4) \ge 0$
+    (Eq. 24 times $\Delta\omega_i$); a batch of rates `(..., n)` gives `(...)`."""
     w = _relative_rates(jnp.asarray(thetadot, dtype=jnp.float64))
     return jnp.sum(p.c_hat * w**2 + p.d_hat * w**4)

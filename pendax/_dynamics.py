@@ -4,7 +4,10 @@ $$M(\theta)\ddot\theta + S(\theta)[\dot\theta]^2 + C\dot\theta + D(\dot\theta) +
 = \tau, \qquad Q := -\{S[\dot\theta]^2 + C\dot\theta + D + F\}.$$
 
 All functions are pure, take one pendulum and one state, are vectorised over the bodies (no
-Python loop) and jitted; batch them with `jax.vmap`.
+Python loop) and jitted; batch them with `jax.vmap`. The per-state measures — `kinetic_energy`,
+`potential_energy`, `energy`, `hinge_positions`, `cm_positions` — also take a batch of states
+`(..., n)` (a trajectory `(T, n)`: `energy(p, res.theta, res.thetadot)`) and map over its
+leading axes (`pendax._pendulum.over_states`).
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ from jaxtyping import Array, ArrayLike, Float
 
 from . import _chain
 from ._damping import damping_forces
-from ._pendulum import Pendulum, _mbar
+from ._pendulum import Pendulum, _mbar, over_states
 
 __all__ = [
     "mass_matrix",
@@ -165,39 +168,48 @@ def forward_dynamics(
 
 
 @jax.jit
+@over_states
 def kinetic_energy(
     p: Pendulum, theta: Float[ArrayLike, " n"], thetadot: Float[ArrayLike, " n"]
 ) -> Float[Array, ""]:
-    r"""$T = \tfrac12\dot\theta^T M(\theta)\dot\theta$."""
+    r"""$T = \tfrac12\dot\theta^T M(\theta)\dot\theta$; a batch of states `(..., n)` gives `(...)`."""
     thetadot = jnp.asarray(thetadot, dtype=jnp.float64)
     return 0.5 * thetadot @ mass_matrix(p, theta) @ thetadot
 
 
 @jax.jit
+@over_states
 def potential_energy(p: Pendulum, theta: Float[ArrayLike, " n"]) -> Float[Array, ""]:
-    r"""Gravitational potential $U = \sum_i m_i g y_i$ of the CMs (Eq. 12), zero at the pivot height."""
+    r"""Gravitational potential $U = \sum_i m_i g y_i$ of the CMs (Eq. 12), zero at the pivot
+    height; a batch of states `(..., n)` gives `(...)`."""
     return p.g * jnp.sum(p.m * cm_positions(p, theta)[:, 1])
 
 
 @jax.jit
+@over_states
 def energy(
     p: Pendulum, theta: Float[ArrayLike, " n"], thetadot: Float[ArrayLike, " n"]
 ) -> Float[Array, ""]:
-    """Total mechanical energy $T + U$; conserved when undamped and uncontrolled."""
+    """Total mechanical energy $T + U$; conserved when undamped and uncontrolled. A batch of
+    states `(..., n)` (e.g. a run's `theta`, `thetadot`, `(T, n)`) gives `(...)`."""
     return kinetic_energy(p, theta, thetadot) + potential_energy(p, theta)
 
 
 @jax.jit
+@over_states
 def hinge_positions(p: Pendulum, theta: Float[ArrayLike, " n"]) -> Float[Array, "n+1 2"]:
-    r"""Positions of the pivot O, the hinges $O_1 \dots O_{n-1}$ and the tip $O_n$ (Fig. 1)."""
+    r"""Positions of the pivot O, the hinges $O_1 \dots O_{n-1}$ and the tip $O_n$ (Fig. 1),
+    `(n+1, 2)`; `(..., n+1, 2)` for a batch of states `(..., n)`."""
     theta = jnp.asarray(theta, dtype=jnp.float64)
     seg = p.l[:, None] * jnp.stack([jnp.sin(theta), -jnp.cos(theta)], axis=-1)
     return jnp.concatenate([jnp.zeros((1, 2)), jnp.cumsum(seg, axis=0)])
 
 
 @jax.jit
+@over_states
 def cm_positions(p: Pendulum, theta: Float[ArrayLike, " n"]) -> Float[Array, "n 2"]:
-    r"""Centre-of-mass positions $(x_i, y_i)$, Eq. (12): upper hinge + $b_i l_i$ at angle $\theta_i + \psi_i$."""
+    r"""Centre-of-mass positions $(x_i, y_i)$, Eq. (12): upper hinge + $b_i l_i$ at angle
+    $\theta_i + \psi_i$, `(n, 2)`; `(..., n, 2)` for a batch of states `(..., n)`."""
     theta = jnp.asarray(theta, dtype=jnp.float64)
     phi = theta + p.psi
     off = (p.b * p.l)[:, None] * jnp.stack([jnp.sin(phi), -jnp.cos(phi)], axis=-1)

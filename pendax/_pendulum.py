@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import functools
+from collections.abc import Callable, Sequence
 
 import equinox as eqx
 import jax
@@ -187,6 +188,33 @@ def paper_pendulum(
     if densities is not None:
         p = p.with_densities(densities, PAPER_DENSITY)
     return p
+
+
+def over_states(fn: Callable) -> Callable:
+    """`fn(p, *states)`, written for one state (each argument `(n,)`), extended to a batch:
+    states of shape `(..., n)` (e.g. a trajectory `(T, n)`) are broadcast against each other
+    and mapped by `jax.vmap` over their leading axes; the result gets the same leading axes.
+    One state goes straight to `fn`. A state whose last axis is not the pendulum's `n` is a
+    `ValueError` naming the argument (shapes are static: raised at trace time)."""
+    names = fn.__code__.co_varnames[1 : fn.__code__.co_argcount]
+
+    @functools.wraps(fn)
+    def batched(p: Pendulum, *states):
+        states = [jnp.asarray(s, dtype=jnp.float64) for s in states]
+        for name, s in zip(names, states, strict=True):
+            if s.ndim == 0 or s.shape[-1] != p.n:
+                raise ValueError(
+                    f"{name}: expected shape (n,) or (..., n) with n = {p.n} (one value per "
+                    f"body, any leading batch axes), got {s.shape}."
+                )
+        lead = jnp.broadcast_shapes(*(s.shape[:-1] for s in states))
+        if not lead:
+            return fn(p, *states)
+        flat = [jnp.broadcast_to(s, lead + s.shape[-1:]).reshape(-1, p.n) for s in states]
+        out = jax.vmap(fn, in_axes=(None,) + (0,) * len(flat))(p, *flat)
+        return out.reshape(lead + out.shape[1:])
+
+    return batched
 
 
 def _mbar(m: Array) -> Array:
