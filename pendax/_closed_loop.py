@@ -6,6 +6,7 @@ parameter values do not recompile), callable as a diffrax vector field `f(t, y, 
 `diffrax.SubSaveAt(fn=loop.observe)`, never recomputed afterwards:
 
 - `NominalLoop`: $M\ddot\theta = Q + Q^C$ (Eq. 29 with Eqs. 34/36), $y = (\theta, \dot\theta)$;
+  with `controller=None` the free pendulum $M\ddot\theta = Q$ (`forward_dynamics`, $Q^C = 0$);
 - `CoupledLoop`: nominal and actual systems together (Eqs. 46–47),
   $y = (\theta, \dot\theta, \theta_a, \dot\theta_a)$, $Q^C$ from the nominal state applied to both
   and $Q^u$ (Eq. 44) to the actual one. The state is the *actual* one, not the error: the error
@@ -30,14 +31,16 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ._control import LyapunovController, SlidingModeController
-from ._dynamics import forward_dynamics
+from ._control import ControlDiagnostics, LyapunovController, SlidingModeController
+from ._damping import dissipation_rate
+from ._dynamics import energy, forward_dynamics
 from ._pendulum import Pendulum
 from ._robust import beta_required
 from ._solver import AbstractRosenbrock, Rodas5P, rosenbrock_stats
 
 __all__ = [
     "NominalLoop",
+    "free_diagnostics",
     "CoupledLoop",
     "TrackingErrorLoop",
     "SimulationError",
@@ -51,20 +54,29 @@ __all__ = [
 class NominalLoop(eqx.Module):
     r"""The nominal closed loop $\dot y = (\dot\theta, M^{-1}(Q + Q^C))$ (Eq. 29 with Eq. 34/36).
 
-    **Fields:** `p` (the `Pendulum`), `controller` (a `LyapunovController`), `integrals`
-    (static; carry $I = \int(\|Q^C\|^2, tV)\,dt$ as a second state, module docstring).
+    **Fields:** `p` (the `Pendulum`), `controller` (a `LyapunovController`, or None for the
+    free pendulum $M\ddot\theta = Q$: `forward_dynamics`, and every controller quantity
+    zero, `free_diagnostics`), `integrals` (static; carry $I = \int(\|Q^C\|^2, tV)\,dt$ as a
+    second state, module docstring), `mechanics` (static; `observe` also returns the
+    mechanical `energy` $T + U$ and the hinges' `dissipation` rate, Eqs. 24-27).
     """
 
     p: Pendulum
-    controller: LyapunovController
+    controller: LyapunovController | None
     integrals: bool = eqx.field(static=True, default=False)
+    mechanics: bool = eqx.field(static=True, default=False)
 
     def _state(self, y):
         return y[0] if self.integrals else y
 
+    def _diagnostics(self, theta, thetadot) -> ControlDiagnostics:
+        if self.controller is None:
+            return free_diagnostics(self.p, theta, thetadot)
+        return self.controller.diagnostics(self.p, theta, thetadot)
+
     def __call__(self, t, y, args):
         theta, thetadot = self._state(y)
-        d = self.controller.diagnostics(self.p, theta, thetadot)
+        d = self._diagnostics(theta, thetadot)
         rates = (thetadot, d.thetadd)
         if not self.integrals:
             return rates
@@ -72,19 +84,35 @@ class NominalLoop(eqx.Module):
 
     def observe(self, t, y, args) -> dict[str, Array]:
         """`theta`, `thetadot`, `Q_c`, `V`, `norm_A`, `lam`, `residual` ($A\\ddot\\theta - b$),
-        `slide` (the sliding guard's weight $\\sigma$)."""
+        `slide` (the sliding guard's weight $\\sigma$); with `mechanics` also `energy` and
+        `dissipation`."""
         theta, thetadot = self._state(y)
-        d = self.controller.diagnostics(self.p, theta, thetadot)
-        return dict(
+        d = self._diagnostics(theta, thetadot)
+        out = dict(
             theta=theta, thetadot=thetadot, Q_c=d.Q_c, V=d.V, norm_A=d.norm_A, lam=d.lam,
             residual=d.residual, slide=d.slide,
         )  # fmt: skip
+        if self.mechanics:
+            out.update(
+                energy=energy(self.p, theta, thetadot),
+                dissipation=dissipation_rate(self.p, thetadot),
+            )
+        return out
 
     def observe_manifold(self, t, y, args) -> dict[str, Array]:
         """`norm_A` and `V` alone (for saving at every step: the minimum of |A| is sharp)."""
         theta, thetadot = self._state(y)
-        d = self.controller.diagnostics(self.p, theta, thetadot)
+        d = self._diagnostics(theta, thetadot)
         return dict(norm_A=d.norm_A, V=d.V)
+
+
+def free_diagnostics(p: Pendulum, theta: Array, thetadot: Array) -> ControlDiagnostics:
+    """`ControlDiagnostics` of the uncontrolled pendulum: `thetadd` = $M^{-1}Q$
+    (`forward_dynamics`), no torque, and every controller quantity (`V`, `A`, `b`, `norm_A`,
+    `lam`, `residual`, `slide`) zero — there is no V."""
+    z = jnp.zeros((), jnp.float64)
+    zn = jnp.zeros_like(thetadot)
+    return ControlDiagnostics(z, zn, z, z, z, zn, forward_dynamics(p, theta, thetadot), z, z)
 
 
 def _sliding_gain(smc: SlidingModeController | None):

@@ -1,5 +1,6 @@
 r"""Closed-loop simulation: the nominal system (Sect. 3, Eq. 29) and the coupled nominal + actual
-system (Sect. 4, Eqs. 46–47), as thin users of `pendax._closed_loop.solve_loop`.
+system (Sect. 4, Eqs. 46–47), as thin users of `pendax._closed_loop.solve_loop`; and, with no
+controller, the free pendulum $M\ddot\theta = Q$ (`simulate(p, None, ...)`).
 
 Every diagnostic (V, |A|, λ, the constraint residual, $Q^C$, $Q^u$, Eq. 53's β) is saved during
 the solve by the loop's `observe`; the results are pytrees (`stats` and `result` are leaves, as
@@ -133,11 +134,15 @@ def _state_vector(name: str, v, n: int, default=None) -> Array:
     return v
 
 
-def _check_controller(p: Pendulum, controller: LyapunovController) -> None:
-    """The controller's target and weight fit the pendulum's n bodies (`ValueError` naming them)."""
+def _check_controller(p: Pendulum, controller: LyapunovController, free: bool = False) -> None:
+    """The controller's target and weight fit the pendulum's n bodies (`ValueError` naming
+    them); with `free`, None (no controller) is accepted too."""
+    if free and controller is None:
+        return
     if not isinstance(controller, LyapunovController):
+        alt = " or None (the free pendulum)" if free else ""
         raise ValueError(
-            f"controller: must be a LyapunovController, got {type(controller).__name__}."
+            f"controller: must be a LyapunovController{alt}, got {type(controller).__name__}."
         )
     theta_f = controller.V.theta_f
     if theta_f is not None and jnp.shape(theta_f) not in ((), (p.n,)):
@@ -201,11 +206,15 @@ def _timed_solve(*args):
 
 
 class NominalResult(_RunResult):
-    """A nominal closed-loop run sampled at `t` (every 0.01 s by default).
+    """A nominal closed-loop run, or a free one (no controller), sampled at `t` (every 0.01 s
+    by default).
 
     `theta`, `thetadot` `(T, n)`; `Q_c` `(T, n)`; `V`, `norm_A` (|A|), `lam` (λ of Eq. 36),
     `residual` ($A\\ddot\\theta - b$), `slide` (the sliding guard's weight: 1 on A = 0)
-    `(T,)`. With `save_steps=True` also `t_steps`,
+    `(T,)`; `energy` ($T + U$) and `dissipation` (the power lost in the hinges, Eqs. 24-27:
+    $\\dot E = \\dot\\theta\\cdot Q^C - $ `dissipation`) `(T,)`. A free run holds zeros in
+    `Q_c`, `V`, `norm_A`, `lam`, `residual` and `slide` (no controller, no V), `V_error` 0 and
+    `V_tol` inf (no constraint: `success` is `solved`). With `save_steps=True` also `t_steps`,
     `norm_A_steps`, `V_steps` at every accepted solver step (the minimum of |A| is sharp).
     `stats`: steps accepted/rejected, RHS/Jacobian evaluations, LU factorisations; `result`,
     `success`, `message`, `wall_time_s` (includes compilation on a first call).
@@ -220,6 +229,8 @@ class NominalResult(_RunResult):
     lam: Float[Array, " T"]
     residual: Float[Array, " T"]
     slide: Float[Array, " T"]
+    energy: Float[Array, " T"]
+    dissipation: Float[Array, " T"]
     t_steps: Float[Array, " S"] | None
     norm_A_steps: Float[Array, " S"] | None
     V_steps: Float[Array, " S"] | None
@@ -233,7 +244,7 @@ def _saved_steps(sol, k):
 
 def simulate(
     p: Pendulum,
-    controller: LyapunovController,
+    controller: LyapunovController | None,
     theta0: Float[ArrayLike, " n"],
     thetadot0: Float[ArrayLike, " n"] | None = None,
     t1: float = 25.0,
@@ -252,11 +263,15 @@ def simulate(
     progress: bool = False,
     V_tol: float | None = None,
 ) -> NominalResult:
-    """Simulate the nominal closed loop $M\\ddot\\theta = Q + Q^C$ from $(\\theta_0, \\dot\\theta_0)$.
+    """Simulate the nominal closed loop $M\\ddot\\theta = Q + Q^C$ from $(\\theta_0, \\dot\\theta_0)$,
+    or the free pendulum $M\\ddot\\theta = Q$ (`controller=None`).
 
     **Arguments:**
 
-    - `p`, `controller`: the pendulum and its `LyapunovController`.
+    - `p`, `controller`: the pendulum and its `LyapunovController`, or None: no torque, the
+      pendulum swings (and, where it has hinge damping, loses `dissipation`) on its own —
+      `energy` is conserved to the tolerances without damping; no V, so no constraint check
+      and no `save_steps`.
     - `theta0`, `thetadot0`: the initial state (`thetadot0` default: at rest).
     - `t1`: the horizon (default 25 s, Sect. 3.2).
     - `solver`: any diffrax solver (default `Rodas5P`); `rtol`, `atol` (default the paper's
@@ -268,7 +283,7 @@ def simulate(
       the constraint did not hold (else return the result with `success=False`).
     - `progress`: diffrax's progress meter.
     - `V_tol`: how far V may leave $V_0e^{-\\alpha t}$ (`V_error`) before the run counts as
-      failed; default `default_V_tol(rtol)` = max(50 rtol, 1e-4).
+      failed; default `default_V_tol(rtol)` = max(50 rtol, 1e-4); unused by a free run.
 
     `dtmax` (default 0.2 s; None: unbounded) caps the step: while the loop slides along A = 0
     the error estimate allows steps of 0.7 s, and one of them can jump over the exit from the
@@ -284,10 +299,17 @@ def simulate(
     if dtmax is not None and not (np.isfinite(dtmax) and dtmax > 0):
         raise ValueError(f"dtmax: must be positive (or None), got {dtmax}.")
     ss = stepsize_controller or diffrax.PIDController(rtol=rtol, atol=atol, dtmax=dtmax)
-    _check_controller(p, controller)
-    _check_V_start(controller, theta0, thetadot0)
+    _check_controller(p, controller, free=True)
+    free = controller is None
+    if free and save_steps:
+        raise ValueError(
+            "save_steps: saves |A| and V of the controller at every step; a free run "
+            "(controller=None) has neither."
+        )
+    if not free:
+        _check_V_start(controller, theta0, thetadot0)
     ts = _save_times(t1, ts, dt_save)
-    loop = NominalLoop(p, controller)
+    loop = NominalLoop(p, controller, mechanics=True)
     subs = [diffrax.SubSaveAt(ts=ts, fn=loop.observe)]
     if save_steps:
         subs.append(diffrax.SubSaveAt(steps=True, fn=loop.observe_manifold))
@@ -295,9 +317,13 @@ def simulate(
         loop, (theta0, thetadot0), t1, diffrax.SaveAt(subs=subs), solver, ss, dt0, max_steps,
         progress,
     )  # fmt: skip
-    V_err, V_tol = _constraint_check(sol.ts[0], sol.ys[0]["V"], controller, ss, rtol, V_tol)
+    if free:
+        V_err, V_tol = jnp.zeros(()), jnp.asarray(jnp.inf)
+    else:
+        V_err, V_tol = _constraint_check(sol.ts[0], sol.ys[0]["V"], controller, ss, rtol, V_tol)
     if throw:
-        _raise_on_failure(sol.result, V_err, V_tol, "The nominal closed-loop solve")
+        what = "The free (uncontrolled) solve" if free else "The nominal closed-loop solve"
+        _raise_on_failure(sol.result, V_err, V_tol, what)
     t_steps = steps = None
     if save_steps:
         t_steps, steps = _saved_steps(sol, 1)
