@@ -302,7 +302,6 @@ def _sweep(args) -> int:
     case = px.paper_case(args.case)
     model = px.paper_uncertainty(case.p.n, args.halfwidth)
     per, devices, n_chunks = sweep_plan(args.samples, args.chunk, jax.local_device_count())
-    per_chunk = per * devices
     log(
         f"sweep: {args.samples} samples, case ({args.case}), density 7850 ± {args.halfwidth} "
         f"kg/m^3, seed {args.seed}; {n_chunks} chunk(s) of {per} samples on each of "
@@ -311,9 +310,8 @@ def _sweep(args) -> int:
     log("sweep: nominal solve (dense output), then compiling the per-device program")
 
     def on_chunk(done, total, elapsed):
-        rate = min(done * per_chunk, args.samples) / elapsed
         eta = (total - done) * elapsed / done
-        log(f"sweep: chunk {done}/{total}, {rate:.2f} samples/s, ETA {eta:.0f} s")
+        log(f"sweep: {done}/{total} samples, {done / elapsed:.2f} samples/s, ETA {eta:.0f} s")
 
     # per-sample records go to disk chunk by chunk (process 0), the summary and the figures
     # come from the running reductions: memory is bounded by the chunk
@@ -337,14 +335,19 @@ def _sweep(args) -> int:
         log("sweep: figures (and the worst sample's coupled run)")
         write_atomic(out / "histograms.png",
                      lambda tmp: pl.plot_sweep(res, f"Case ({args.case})", tmp), out)  # fmt: skip
-        w = summary["worst_sample"]["index"]
-        pa = case.p.with_densities(np.asarray(summary["worst_sample"]["density"]), px.PAPER_DENSITY)
-        u = px.simulate_uncertain(case.p, pa, case.controller, case.smc, case.theta0, t1=args.t1)
-        write_atomic(out / "worst_sample_tracking.png", lambda tmp: pl.plot_tracking(
-            u.t, u.e, u.edot, res.bound_e, res.bound_edot,
-            title=f"worst sample #{w}: tracking errors", path=tmp), out)  # fmt: skip
+        worst = summary["worst_sample"]  # None if no sample succeeded
+        if worst is not None:
+            w = worst["index"]
+            pa = case.p.with_densities(np.asarray(worst["density"]), px.PAPER_DENSITY)
+            u = px.simulate_uncertain(case.p, pa, case.controller, case.smc, case.theta0,
+                                      t1=args.t1)  # fmt: skip
+            write_atomic(out / "worst_sample_tracking.png", lambda tmp: pl.plot_tracking(
+                u.t, u.e, u.edot, res.bound_e, res.bound_edot,
+                title=f"worst sample #{w}: tracking errors", path=tmp), out)  # fmt: skip
+    beta_max = summary["beta_required_max"]
     print(f"[pendax] {summary['succeeded']}/{summary['samples']} succeeded, within bounds "
-          f"{summary['within_bounds_fraction']:.1%}, beta required max {summary['beta_required_max']:.1f}, "
+          f"{summary['within_bounds_fraction']:.1%}, beta required max "
+          f"{'-' if beta_max is None else f'{beta_max:.1f}'}, "
           f"{summary['samples_per_second']:.2f} samples/s on {summary['devices']} device(s); results in {out.resolve()}")  # fmt: skip
     return 0
 

@@ -203,8 +203,9 @@ class SweepChunk:
 class SweepStats:
     """Running reductions of a sweep, updated chunk by chunk (`add`): everything `summary()` and
     `pendax.plots.plot_sweep` need, with no per-sample array (what a streamed sweep returns).
-    Counts, maxima, the first `FAILED_KEPT` failures and the worst sample are exact; quantiles
-    come from the `LogHistogram`s of `HISTOGRAMS`."""
+    Counts, maxima, the first `FAILED_KEPT` failures and the worst (successful) sample are
+    exact; quantiles come from the `LogHistogram`s of `HISTOGRAMS`. A failed sample counts as
+    out of bounds and is never the worst sample (`worst_sample` is None if none succeeded)."""
 
     bound_e: float
     bound_edot: float
@@ -240,7 +241,7 @@ class SweepStats:
         ok = st["success"]
         self.samples += len(chunk)
         self.succeeded += int(ok.sum())
-        self.within_bounds += int((st["within_bounds"] & ok).sum())
+        self.within_bounds += int(st["within_bounds"].sum())  # False for a failed sample
         self.beta_guaranteed += int(((st["beta_required"] <= self.beta) & ok).sum())
         room = FAILED_KEPT - len(self.failed_samples)
         self.failed_samples += [chunk.sample(i) for i in np.flatnonzero(~ok)[:room]]
@@ -249,14 +250,12 @@ class SweepStats:
                 self.maxima[k] = max(self.maxima.get(k, -math.inf), float(np.max(st[k][ok])))
         for k, h in self.histograms.items():
             h.add(st[k][ok])
-        # the worst sample: the first of the largest max(|e_a|/bound_e, |edot_a|/bound_edot),
-        # a failed sample counting as infinite
-        score = np.where(
-            ok, np.maximum(st["max_abs_e"] / self.bound_e, st["max_abs_edot"] / self.bound_edot),
-            np.inf,
-        )  # fmt: skip
+        # the worst sample: the first successful one of the largest
+        # max(|e_a|/bound_e, |edot_a|/bound_edot) (NaN as +inf); failures are listed apart
+        score = np.maximum(st["max_abs_e"] / self.bound_e, st["max_abs_edot"] / self.bound_edot)
+        score = np.where(ok, np.where(np.isnan(score), np.inf, score), -np.inf)
         w = int(np.argmax(score))
-        if score[w] > self.worst_score:
+        if ok[w] and score[w] > self.worst_score:
             self.worst_score = float(score[w])
             self.worst_sample = {**chunk.sample(w), **{k: v[w].item() for k, v in st.items()}}
 
@@ -309,7 +308,8 @@ class SweepResult:
 
     `params[name]` `(samples, n)`: the sampled parameters; `stats[name]` `(samples,)`:
     `success`, `max_abs_e`, `max_abs_edot`, `within_bounds`, `max_norm_s`, `beta_required`,
-    `peak_abs_Qu`, `final_error`, `steps`.
+    `peak_abs_Qu`, `final_error`, `steps`. `within_bounds` is False for a failed sample (its
+    maxima cover only the steps it took).
     """
 
     params: dict
@@ -333,7 +333,7 @@ class SweepResult:
 
     @property
     def within_bounds_fraction(self) -> float:
-        return float(np.mean(self.stats["within_bounds"] & self.stats["success"]))
+        return float(np.mean(self.stats["within_bounds"]))
 
     def histogram(self, key: str) -> LogHistogram:
         """The `LogHistogram` of stat `key` over the successful samples."""
@@ -413,7 +413,8 @@ def sweep_pendulums(
     `chunk_size` × devices uses only as many devices as it fills. Under `jax.distributed` each
     process runs every `process_count`-th chunk, and each round of
     chunks is all-gathered. Failures (`throw=False` per sample) are counted and reported with
-    their parameters. `callback(done, total, elapsed_s)` follows this process's chunks.
+    their parameters. `callback(done, total, elapsed_s)` follows this process's samples: after
+    each of its chunks, `done` of its `total` samples (padding apart) are finished.
 
     Without `sink`, returns a `SweepResult` (per-sample arrays in memory). With it,
     `sink(SweepChunk)` receives every chunk in sample order as it finishes (on every process)
@@ -502,19 +503,22 @@ def _sweep(
         out.update({f"param_{k}": v for k, v in values.items()})
         return jax.tree_util.tree_map(np.asarray, out)
 
+    sizes = [min(chunk, samples - c * chunk) for c in mine]  # this process's samples a chunk
+    total = sum(sizes)
     bar = None
     if progress:
-        bar = tqdm(total=len(mine) * chunk, unit="sample", desc="sweep")
+        bar = tqdm(total=total, unit="sample", desc="sweep")
     # round r: process q runs chunk r * pcount + q; a process without one in the last round
     # recomputes the last chunk as its stand-in in the all-gather (it would wait there anyway)
     for r in range(math.ceil(n_chunks / pcount)):
         out = compute(mine[r] if r < len(mine) else n_chunks - 1)
         el = time.perf_counter() - t_start
+        done = sum(sizes[: r + 1])
         if r < len(mine) and bar is not None:
-            bar.update(chunk)
-            bar.set_postfix(samples_per_s=f"{(r + 1) * chunk / el:.2f}")
+            bar.update(sizes[r])
+            bar.set_postfix(samples_per_s=f"{done / el:.2f}")
         if r < len(mine) and callback is not None:
-            callback(r + 1, len(mine), el)
+            callback(done, total, el)
         got = gather_chunks({k: v[None] for k, v in out.items()}, pcount)  # (pcount, chunk)
         for q, c in enumerate(range(r * pcount, min((r + 1) * pcount, n_chunks))):
             sink(_chunk(c, chunk, samples, {k: v[q] for k, v in got.items()}, smc))
@@ -530,7 +534,10 @@ def _chunk(c: int, chunk: int, samples: int, out: dict, smc) -> SweepChunk:
     params = {k[len("param_") :]: v[:size] for k, v in out.items() if k.startswith("param_")}
     stats = {k: v[:size] for k, v in out.items() if not k.startswith("param_")}
     stats["success"] = stats["success"].astype(bool)
-    stats["within_bounds"] = (stats["max_abs_e"] <= float(smc.bound_e)) & (
-        stats["max_abs_edot"] <= float(smc.bound_edot)
+    # a failed sample's maxima cover only the steps it took: never within bounds
+    stats["within_bounds"] = (
+        stats["success"]
+        & (stats["max_abs_e"] <= float(smc.bound_e))
+        & (stats["max_abs_edot"] <= float(smc.bound_edot))
     )
     return SweepChunk(c * chunk, params, stats)

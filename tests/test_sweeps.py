@@ -11,6 +11,7 @@ import tracemalloc
 import weakref
 from pathlib import Path
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -102,9 +103,75 @@ def test_failed_sample_reported_with_parameters(small, monkeypatch):
     s = r.summary()
     assert s["failed"] == 3 and len(s["failed_samples"]) == 3
     np.testing.assert_allclose(s["failed_samples"][1]["density"], r.params["density"][1])
-    assert s["worst_sample"]["index"] == 0 and s["beta_required_max"] is None
+    # a failed sample is out of bounds and never the worst sample
+    assert not r.stats["within_bounds"].any() and s["within_bounds_fraction"] == 0.0
+    assert s["worst_sample"] is None and s["beta_required_max"] is None
     monkeypatch.setattr(_sweeps, "FAILED_KEPT", 2)  # the list is bounded: the first ones
     assert [f["index"] for f in r.summary()["failed_samples"]] == [0, 1]
+
+
+def _raw(e, edot, success):
+    """A chunk's raw per-sample results (`_sweeps._chunk`'s input) with these maxima."""
+    k = len(e)
+    return {"max_abs_e": np.asarray(e, float), "max_abs_edot": np.asarray(edot, float),
+            "success": np.asarray(success), **{s: np.ones(k) for s in _sweeps.MAXIMA},
+            "final_error": np.zeros(k), "steps": np.full(k, 10),
+            "param_l": np.arange(k, dtype=float)[:, None] * [1.0, 2.0]}  # fmt: skip
+
+
+def test_summary_agrees_with_its_samples(small):
+    """Two chunks built directly: a failed sample whose maxima (over the steps it took) are
+    small is out of bounds, listed among the failures and not the worst sample (the worst of the
+    successful ones is); `within_bounds_fraction` is the mean of the flags, in memory and
+    streamed. (Before: the failure was flagged within bounds, reported as the worst sample, and
+    the fraction disagreed with the flags.)"""
+    case, _ = small
+    be, bd = float(case.smc.bound_e), float(case.smc.bound_edot)
+    raws = [_raw([1e-9, 3e-9, 2e-9], [1e-8, 1e-8, 1e-8], [True, False, True]),
+            _raw([4e-9, 2 * be, -np.inf], [1e-8, 1e-8, -np.inf], [True, True, False])]  # fmt: skip
+    chunks = [_sweeps._chunk(c, 3, 6, raw, case.smc) for c, raw in enumerate(raws)]
+    flags = np.concatenate([c.stats["within_bounds"] for c in chunks])
+    np.testing.assert_array_equal(flags, [True, False, True, True, False, False])
+    stats = _sweeps.SweepStats(be, bd, float(case.smc.beta), float(case.smc.eps))
+    for c in chunks:
+        stats.add(c)
+    cat = lambda name: {k: np.concatenate([getattr(c, name)[k] for c in chunks])
+                        for k in getattr(chunks[0], name)}  # fmt: skip
+    mem = _sweeps.SweepResult(cat("params"), cat("stats"), be, bd, 1e5, 1e-4, 1.0, 1, 1)
+    for s in (stats.summary(), mem.summary()):
+        assert s["within_bounds_fraction"] == flags.mean() == 0.5
+        assert s["failed"] == 2 and [f["index"] for f in s["failed_samples"]] == [1, 5]
+        assert s["worst_sample"]["index"] == 4 and s["worst_sample"]["success"]
+        assert s["worst_sample"]["l"] == [1.0, 2.0]
+    assert mem.within_bounds_fraction == stats.within_bounds_fraction == 0.5
+    only_failed = _sweeps.SweepStats(be, bd, 1e5, 1e-4)
+    only_failed.add(_sweeps._chunk(0, 2, 2, _raw([1e-9, 1e-9], [1e-9, 1e-9], [False] * 2),
+                                   case.smc))  # fmt: skip
+    assert only_failed.summary()["worst_sample"] is None
+    assert only_failed.summary()["within_bounds_fraction"] == 0.0
+
+
+def test_one_failed_sample_and_the_callback_counts_samples(small):
+    """A real sweep with one sample that fails (a NaN damping: every step rejected up to
+    max_steps): it alone is out of bounds and failed, the worst sample is a successful one, and
+    `callback` reports samples (2 then 3 of 3 in chunks of 2), not chunks (was 1 then 2 of 2)."""
+    case, model = small
+    vals, acts = model.sample(px_key(3), case.p, 3)
+    acts = eqx.tree_at(lambda q: q.c_hat, acts, acts.c_hat.at[1].set(jnp.nan))
+    calls = []
+    r = px.sweep_pendulums(case.p, case.controller, case.smc, case.theta0, acts, params=vals,
+                           t1=0.5, chunk_size=2, callback=lambda *a: calls.append(a[:2]))  # fmt: skip
+    assert calls == [(2, 3), (3, 3)]
+    np.testing.assert_array_equal(r.stats["success"], [True, False, True])
+    np.testing.assert_array_equal(r.stats["within_bounds"], [True, False, True])
+    s = r.summary()
+    assert s["within_bounds_fraction"] == r.stats["within_bounds"].mean() == 2 / 3
+    assert [f["index"] for f in s["failed_samples"]] == [1]
+    score = np.maximum(
+        r.stats["max_abs_e"] / s["bound_e"], r.stats["max_abs_edot"] / s["bound_edot"]
+    )
+    assert s["worst_sample"]["index"] == (0 if score[0] >= score[2] else 2)
+    assert _sweeps.SweepStats.of(r).summary()["worst_sample"] == s["worst_sample"]
 
 
 # what a summary holds apart from the timing and the quantiles (exact in memory, binned streamed)
