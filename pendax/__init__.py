@@ -94,6 +94,8 @@ from ._tuning import TuningResult as TuningResult
 from ._tuning import tune as tune
 from ._uncertainty import Normal as Normal
 from ._uncertainty import UncertaintyModel as UncertaintyModel
+from ._uncertainty import UncertaintySpec as UncertaintySpec
 from ._uncertainty import Uniform as Uniform
 from ._uncertainty import paper_uncertainty as paper_uncertainty
+from ._uncertainty import parse_uncertainty as parse_uncertainty
 from ._uncertainty import sample_actual_pendulums as sample_actual_pendulums

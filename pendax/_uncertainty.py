@@ -4,9 +4,17 @@ model that draws actual pendulums from them, and the corners of its parameter bo
 The one sampler of actual systems: the sweeps, `propose_beta` and robust tuning all draw through
 `UncertaintyModel.sample` (sample $i$ from `fold_in(key, i)`, so a sample does not depend on
 how many are drawn) and `UncertaintyModel.corners`.
+
+**Specs** (`pendax sweep --uncertainty`): `parse_uncertainty(["l=uniform:±5%", ...], p)` builds
+a model from `FIELD=DIST` strings; `UncertaintyModel.to_json`/`from_json` write and read a
+model exactly (so a sweep's summary can rerun it).
 """
 
 from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Sequence
 
 import equinox as eqx
 import jax
@@ -20,11 +28,15 @@ __all__ = [
     "Uniform",
     "Normal",
     "UncertaintyModel",
+    "UncertaintySpec",
     "paper_uncertainty",
+    "parse_uncertainty",
     "sample_actual_pendulums",
 ]
 
 _FIELDS = ("density", "m", "J", "l", "b", "psi", "c_hat", "d_hat")
+_POSITIVE = ("density", "m", "J", "l", "b")
+_NONNEGATIVE = ("c_hat", "d_hat")
 
 
 class Uniform(eqx.Module):
@@ -97,13 +109,13 @@ class UncertaintyModel(eqx.Module):
             if not isinstance(d, Uniform | Normal):
                 raise ValueError(f"dists[{k!r}]: must be Uniform or Normal.")
             lo = _concrete(d.low)
-            if k in ("density", "m", "J", "l", "b") and lo is not None and np.any(lo <= 0):
+            if k in _POSITIVE and lo is not None and np.any(lo <= 0):
                 hint = " (give the Normal a positive `low=`)" if isinstance(d, Normal) else ""
                 raise ValueError(
                     f"dists[{k!r}]: {k} is positive, so the lower bound must be positive, got "
                     f"{lo}{hint}."
                 )
-            if k in ("c_hat", "d_hat") and lo is not None and np.any(lo < 0):
+            if k in _NONNEGATIVE and lo is not None and np.any(lo < 0):
                 raise ValueError(f"dists[{k!r}]: the lower bound must be non-negative, got {lo}.")
 
     def sample(self, key: Array, p: Pendulum, num: int) -> tuple[dict, Pendulum]:
@@ -128,6 +140,37 @@ class UncertaintyModel(eqx.Module):
                         f"dists[{nm!r}]: its {field} has shape {shape}; the pendulum has "
                         f"n = {p.n} bodies (use a scalar or shape ({p.n},))."
                     )
+
+    def actual(self, p: Pendulum, values: dict) -> Pendulum:
+        """The actual pendulum with the parameter values `values` (per-body, by name, as
+        `sample` returns them for one sample)."""
+        return _actual(self, p, {k: jnp.asarray(v, jnp.float64) for k, v in values.items()})
+
+    def to_json(self) -> dict:
+        """The model as JSON-ready data (per-body bounds as lists, an infinite bound as None):
+        `from_json` rebuilds it exactly, so it draws the same samples."""
+        out = lambda x: _json_array(np.asarray(x))
+        dists = {}
+        for k in sorted(self.dists):
+            d = self.dists[k]
+            if isinstance(d, Uniform):
+                dists[k] = {"distribution": "uniform", "low": out(d.low), "high": out(d.high)}
+            else:
+                dists[k] = {"distribution": "normal", "mean": out(d.mean), "std": out(d.std),
+                            "low": out(d.low), "high": out(d.high)}  # fmt: skip
+        return {"reference_density": self.reference_density, "dists": dists}
+
+    @classmethod
+    def from_json(cls, data: dict) -> UncertaintyModel:
+        """The model `to_json` wrote."""
+        dists = {}
+        for k, d in data["dists"].items():
+            if d["distribution"] == "uniform":
+                dists[k] = Uniform(_from_json(d["low"], -1), _from_json(d["high"], 1))
+            else:
+                dists[k] = Normal(_from_json(d["mean"], 0), _from_json(d["std"], 0),
+                                  _from_json(d["low"], -1), _from_json(d["high"], 1))  # fmt: skip
+        return cls(dists, reference_density=float(data["reference_density"]))
 
     def corners(self, p: Pendulum) -> tuple[dict, Pendulum]:
         """Four corners of the parameter box around `p`: every body at its lower bounds, every
@@ -168,6 +211,151 @@ def _sample_keys(model: UncertaintyModel, p: Pendulum, keys: Array):
         return vals, _actual(model, p, vals)
 
     return jax.vmap(one)(keys)
+
+
+def _json_array(x: np.ndarray):
+    """A float array as JSON: nested lists (a scalar as a float), +-inf as None."""
+    return np.where(np.isinf(x), None, x.astype(object)).tolist()
+
+
+def _from_json(x, inf_sign: int) -> np.ndarray:
+    """The array `_json_array` wrote, None read as `inf_sign` * inf."""
+    x = np.asarray(x, dtype=object)
+    return np.where(x == None, inf_sign * np.inf, x).astype(np.float64)  # noqa: E711
+
+
+_DISTS = "uniform:±W, uniform:±P%, uniform:LOW,HIGH or normal:MEAN,STD"
+
+
+@dataclasses.dataclass(frozen=True)
+class UncertaintySpec:
+    """One `FIELD=DIST` string, parsed and checked (`UncertaintySpec.parse`, pure Python): `kind`
+    `"about"` (uniform in nominal ± `a`, or ± `a` % if `percent`), `"uniform"` (on [`a`, `b`])
+    or `"normal"` (mean `a`, std `b`; truncated at 0 for a positive or non-negative field).
+    `distribution` resolves it against a nominal pendulum."""
+
+    token: str
+    field: str
+    kind: str
+    a: float
+    b: float = math.nan
+    percent: bool = False
+
+    @classmethod
+    def parse(cls, token: str) -> UncertaintySpec:
+        """Parse `token`; a `ValueError` names the bad part, in one line."""
+        field, eq, dist = token.partition("=")
+        field, dist = field.strip(), dist.strip()
+        if not eq or not field or not dist:
+            raise ValueError(f"{token!r}: expected FIELD=DIST, e.g. l=uniform:±5%.")
+        if field not in _FIELDS:
+            raise ValueError(
+                f"{token!r}: unknown field {field!r}; choose from {', '.join(_FIELDS)}."
+            )
+        name, colon, rest = dist.partition(":")
+        if not colon:  # a bare ±W or ±P%
+            name, rest = "uniform", dist
+        name, rest = name.strip(), rest.strip()
+        if name not in ("uniform", "normal"):
+            raise ValueError(f"{token!r}: unknown distribution {name!r}; use {_DISTS}.")
+        w = rest[1:] if rest.startswith("±") else rest[2:] if rest.startswith("+-") else None
+        if w is not None:
+            if name != "uniform":
+                raise ValueError(f"{token!r}: normal takes MEAN,STD, not a width.")
+            w = w.strip()
+            percent = w.endswith("%")
+            a = _number(token, w.removesuffix("%"), "the width")
+            if not a > 0:
+                raise ValueError(f"{token!r}: the width must be positive, got {w}.")
+            if percent and not a < 100:
+                raise ValueError(
+                    f"{token!r}: a relative width must be below 100 % (the range would reach 0 "
+                    f"or cross it), got {w}."
+                )
+            return cls(token, field, "about", a, percent=percent)
+        parts = rest.split(",")
+        what = ("LOW", "HIGH") if name == "uniform" else ("MEAN", "STD")
+        if len(parts) != 2:
+            raise ValueError(
+                f"{token!r}: {name} takes {','.join(what)}"
+                + (" (or ±W, ±P%)" if name == "uniform" else "")
+                + f", got {rest!r}."
+            )
+        a, b = (_number(token, x, w) for x, w in zip(parts, what, strict=True))
+        spec = cls(token, field, name, a, b)
+        if name == "uniform" and not a < b:
+            raise ValueError(f"{token!r}: needs LOW < HIGH, got {a:g} >= {b:g}.")
+        if name == "normal" and not b > 0:
+            raise ValueError(f"{token!r}: the std must be positive, got {parts[1].strip()}.")
+        spec._check_physical(np.asarray(a), "LOW" if name == "uniform" else "the mean")
+        return spec
+
+    def _check_physical(self, low: np.ndarray, what: str) -> None:
+        """Refuse a lower end (or a normal's mean) where `field` is not physical."""
+        pos = self.field in _POSITIVE
+        if (pos and np.any(low <= 0)) or (self.field in _NONNEGATIVE and np.any(low < 0)):
+            bad = float(np.min(low))
+            body = "" if low.ndim == 0 else f" (body {int(np.argmin(low)) + 1})"
+            sign = "positive (> 0)" if pos else "non-negative"
+            raise ValueError(
+                f"{self.token!r}: {self.field} is {sign}, but {what} is {bad:g}{body}."
+            )
+
+    def distribution(self, p: Pendulum, reference_density: float = PAPER_DENSITY):
+        """The `Uniform` or `Normal` of this spec for pendulum `p` (nominal values: `p`'s
+        fields, `reference_density` for the density)."""
+        if self.kind == "uniform":
+            return Uniform(self.a, self.b)
+        if self.kind == "normal":
+            low = (np.finfo(np.float64).tiny if self.field in _POSITIVE
+                   else 0.0 if self.field in _NONNEGATIVE else -np.inf)  # fmt: skip
+            return Normal(self.a, self.b, low)
+        nominal = (np.full(p.n, float(reference_density)) if self.field == "density"
+                   else np.asarray(getattr(p, self.field), np.float64))  # fmt: skip
+        if self.percent and np.any(nominal == 0):
+            raise ValueError(
+                f"{self.token!r}: a relative width of a nominal {self.field} of 0 (body "
+                f"{int(np.argmin(np.abs(nominal))) + 1}); give an absolute width or range."
+            )
+        w = np.abs(nominal) * self.a / 100 if self.percent else np.full(p.n, self.a)
+        self._check_physical(nominal - w, "nominal - width")
+        return Uniform(nominal - w, nominal + w)
+
+
+def _number(token: str, text: str, what: str) -> float:
+    try:
+        x = float(text)
+    except ValueError:
+        x = math.nan
+    if not math.isfinite(x):
+        raise ValueError(f"{token!r}: {what} {text.strip()!r} is not a finite number.")
+    return x
+
+
+def parse_uncertainty(
+    specs: Sequence[str | UncertaintySpec], p: Pendulum, reference_density: float = PAPER_DENSITY
+) -> UncertaintyModel:
+    """The model of `FIELD=DIST` strings (one a field) about the nominal pendulum `p`:
+
+    - `uniform:±W` (or `+-W`, or bare `±W`): per body uniform in nominal ± W;
+    - `uniform:±P%`: nominal ± P % (P < 100);
+    - `uniform:LOW,HIGH`: uniform on [LOW, HIGH] for every body;
+    - `normal:MEAN,STD`: N(MEAN, STD²) for every body, truncated at 0 for a positive field
+      (density, m, J, l, b) and for the damping (c_hat, d_hat), so no draw is non-physical.
+
+    The nominal density is `reference_density` (m and J scale with density / it). A bad spec
+    raises a one-line `ValueError` naming it: unknown field or distribution, a non-number,
+    a width <= 0, P >= 100, LOW >= HIGH, STD <= 0, a range or mean where the field is not
+    physical (l <= 0, density <= 0, damping < 0, ...), a field given twice.
+    """
+    parsed = [s if isinstance(s, UncertaintySpec) else UncertaintySpec.parse(s) for s in specs]
+    seen = {}
+    for s in parsed:
+        if s.field in seen:
+            raise ValueError(f"{s.token!r}: {s.field} is given twice (also {seen[s.field]!r}).")
+        seen[s.field] = s.token
+    dists = {s.field: s.distribution(p, reference_density) for s in parsed}
+    return UncertaintyModel(dists, reference_density=float(reference_density))
 
 
 def paper_uncertainty(n: int = 10, halfwidth: float = 150.0) -> UncertaintyModel:
