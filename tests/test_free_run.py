@@ -1,32 +1,17 @@
 """The free (uncontrolled) pendulum, `simulate(p, None, ...)`, and the per-state measures on a
 batch of states — on a pendulum that is not the paper's: four bodies cut from mixed polygons
-(a rectangle, a triangle, an aluminium L-body hinged at its other arm, mirrored, and an
-irregular quadrilateral), so that every body has its own m, J, l, b and psi != 0."""
+(`helpers.polygon_pendulum`), every body with its own m, J, l, b and psi."""
 
 import numpy as np
 import pytest
 import scipy.integrate
+from helpers import polygon_pendulum
 
 import pendax as px
 
 THETA0 = np.array([1.2, -0.4, 2.0, 0.3])
 THETADOT0 = np.array([0.0, 1.0, -1.0, 0.5])
 TIGHT = dict(rtol=1e-10, atol=1e-12)
-
-
-def polygon_pendulum(c_hat=0.0, d_hat=0.0) -> px.Pendulum:
-    """Four bodies of mixed polygons (module docstring), body 1 at the pivot."""
-    bodies = [
-        px.polygon_body(
-            [[0, -0.025], [0.6, -0.025], [0.6, 0.025], [0, 0.025]], [0, 0], [0.6, 0], 0.02, 7850
-        ),
-        px.polygon_body([[0, 0], [0.5, -0.1], [0.4, 0.2]], [0, 0], [0.5, -0.1], 0.01, 7850),
-        px.l_body(upper_hinge="b", mirror=True, density=2700.0),
-        px.polygon_body(
-            [[0, -0.05], [0.4, -0.12], [0.45, 0.1], [0.1, 0.08]], [0, 0], [0.42, 0], 0.01, 2700
-        ),
-    ]
-    return px.Pendulum.from_bodies(bodies, c_hat=c_hat, d_hat=d_hat)
 
 
 @pytest.fixture(scope="module")
