@@ -51,13 +51,17 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float
 
 from ._closed_loop import CoupledLoop, NominalLoop, solve_loop
+from ._control import LyapunovController
+from ._equilibrium import static_equilibrium
 from ._gains import GAIN_NAMES, GainMap, controllers
-from ._paper import paper_case
+from ._lyapunov import QuadraticLyapunov
+from ._paper import PAPER_CASES, paper_case
 from ._pendulum import Pendulum
-from ._uncertainty import sample_actual_pendulums
+from ._simulate import _check_controller, _state_vector
+from ._uncertainty import UncertaintyModel, sample_actual_pendulums
 
 __all__ = [
     "OBJECTIVE_TERMS",
@@ -65,6 +69,7 @@ __all__ = [
     "TuningProblem",
     "Trajectory",
     "make_problem",
+    "start_gains",
     "trajectory",
     "objective_terms",
     "check_weights",
@@ -85,14 +90,21 @@ steps resolve that drop well enough for the objective before they do for its gra
 ∂/∂a1 against central differences, T = 3 s: case (i) 4.5e-3 at rtol 1e-7, 2e-5 at 1e-9; case
 (ii) 2.0e-4 at 1e-9, 2e-5 at 1e-10, 4e-6 at 1e-11 (406, 648 and 1,033 steps)."""
 
+UNCERTAIN_RTOL, UNCERTAIN_ATOL = 1e-7, 1e-10
+"""The uncertain tuning problem's default tolerances: the paper's, Sect. 4.2 (`PaperCase`)."""
+
 
 class TuningProblem(eqx.Module):
     """What is solved for each gain value: the nominal pendulum `p`, the actual one(s)
     `p_actual` (uncertain only; a batch of pendulums with a leading axis for robust tuning,
     see `sample_actual_pendulums`), the start `theta0` at rest, the target `theta_f`, the
     horizon `t1`, the save grid `ts`, the A = 0 guard `delta`, tolerances, `max_steps`,
-    the first step `dt0`, the gradient `mode` ("reverse" or "forward") and, for reverse mode,
-    the number of step-loop `checkpoints` (None: diffrax's logarithmic default)."""
+    the first step `dt0`, the gradient `mode` ("reverse" or "forward"), for reverse mode
+    the number of step-loop `checkpoints` (None: diffrax's logarithmic default), and the
+    `controller` template (None: `LyapunovController(V, delta=delta)`, the paper's; else a
+    user's `LyapunovController` whose weight `N`, `guard`, `method` and sliding band are kept
+    and whose quadratic V (Eq. 35) and `delta` are replaced by the tuned gains, `theta_f`
+    and `delta` in each solve)."""
 
     p: Pendulum
     p_actual: Pendulum | None
@@ -111,13 +123,19 @@ class TuningProblem(eqx.Module):
     kappa_peak: float = eqx.field(static=True)
     kappa_singular: float = eqx.field(static=True)
     checkpoints: int | None = eqx.field(static=True, default=None)
+    controller: LyapunovController | None = None
 
 
 def make_problem(
     case: str = "i",
-    n: int = 10,
+    n: int | None = None,
     t1: float = 2.0,
     *,
+    p: Pendulum | None = None,
+    theta0: Float[ArrayLike, " n"] | None = None,
+    theta_f: Float[ArrayLike, " n"] | float | None = None,
+    controller: LyapunovController | None = None,
+    uncertainty: UncertaintyModel | None = None,
     uncertain: bool = False,
     p_actual: Pendulum | None = None,
     samples: int = 0,
@@ -133,48 +151,140 @@ def make_problem(
     kappa_singular: float = 50.0,
     checkpoints: int | None | str = "auto",
 ) -> TuningProblem:
-    """A `TuningProblem` for the paper's case `case` with `n` bodies over [0, `t1`].
+    """A `TuningProblem` over [0, `t1`]: the paper's case `case` with `n` bodies, or any
+    pendulum, start, target, controller and uncertainty of one's own.
+
+    The paper's cases are the shortcut: `make_problem("i", 10, 2.0)` is case (i) of Sect. 3.2
+    (the L-body pendulum, its equilibrium start, θf = π). Each of the following replaces one
+    part of it; what is not given comes from `case`:
+
+    - `p`: the nominal `Pendulum` (default `paper_pendulum(n)`); `n` defaults to 10, or to
+      `p.n` (and must equal it);
+    - `theta0`: the start, at rest, `(n,)` (default the static equilibrium of `p`, as in the
+      paper);
+    - `theta_f`: the target, a scalar for every body or `(n,)` (default `controller.V.theta_f`,
+      else the case's angle, `PAPER_CASES`);
+    - `controller`: a `LyapunovController` with a `QuadraticLyapunov` V (the gains tuned are
+      Eq. 35's): its `N`, `guard`, `method` and sliding band are kept, its `delta` is the
+      default `delta`, and its a1, a2, a12 are where `tune` starts (`start_gains`);
+    - `uncertainty`: an `UncertaintyModel` for robust tuning (`uncertain=True, samples > 0`:
+      `samples` actual pendulums drawn around `p` with `PRNGKey(seed)`); default the paper's
+      densities (7850 ± 150 kg/m³), which only the paper's pendulum may use.
 
     `uncertain=True` solves the coupled nominal + actual system (Eqs. 46–47) with the paper's
-    actual densities, or `p_actual`, or (`samples > 0`) a batch of `samples` random ones
-    (`sample_actual_pendulums`, robust tuning: the objective is the batch mean). Defaults:
+    actual densities (the paper's pendulum only), or `p_actual`, or (`samples > 0`) a batch of
+    `samples` draws (robust tuning: the objective is the batch mean). Defaults:
     `TUNE_RTOL`/`TUNE_ATOL` (1e-10/1e-12) nominal, the paper's 1e-7/1e-10 uncertain. `checkpoints`
     (reverse mode): `"auto"` (one per step up to 4,096 for a single system, diffrax's
-    logarithmic default for a batch), an integer, or None (diffrax's default).
+    logarithmic default for a batch), an integer, or None (diffrax's default). Bad input is a
+    `ValueError` naming the argument, before any compute.
     """
     if mode not in ("reverse", "forward"):
         raise ValueError(f"mode: must be 'reverse' or 'forward', got {mode!r}.")
     if not (np.isfinite(t1) and t1 > 0):
         raise ValueError(f"t1: must be positive, got {t1}.")
-    pc = paper_case(case, n=n)
+    if case not in PAPER_CASES:
+        raise ValueError(f"case: must be one of {sorted(PAPER_CASES)}, got {case!r}.")
+    if p is not None and not isinstance(p, Pendulum):
+        raise ValueError(f"p: must be a Pendulum, got {type(p).__name__}.")
+    if p is not None and n is not None and n != p.n:
+        raise ValueError(f"n: {n} bodies, but the pendulum p has n = {p.n}.")
+    n = (10 if n is None else n) if p is None else p.n
+    pc = paper_case(case, n=n) if p is None else None
+    p = pc.p if p is None else p
+    if controller is not None:
+        _check_controller(p, controller)
+        if not isinstance(controller.V, QuadraticLyapunov):
+            raise ValueError(
+                "controller: the tuner tunes the gains of the quadratic V of Eq. 35 (a1, a2, "
+                f"a12, alpha), so controller.V must be a QuadraticLyapunov, got "
+                f"{type(controller.V).__name__}."
+            )
+    own = None if controller is None else controller.V.theta_f  # the controller's target
+    if theta_f is None:
+        theta_f = PAPER_CASES[case] if own is None else own
+    theta_f = jnp.asarray(theta_f, jnp.float64)
+    theta_f = _state_vector("theta_f", jnp.full((n,), theta_f) if theta_f.ndim == 0 else theta_f, n)
+    if own is not None and not np.array_equal(np.broadcast_to(own, (n,)), np.asarray(theta_f)):
+        raise ValueError(
+            f"theta_f: {np.asarray(theta_f)} differs from the controller's target "
+            f"controller.V.theta_f = {np.asarray(own)}; give one of them."
+        )
+    theta0 = _state_vector(
+        "theta0", theta0, n, pc.theta0 if pc is not None else static_equilibrium(p)
+    )
+    if np.array_equal(np.asarray(theta0), np.asarray(theta_f)):
+        raise ValueError(
+            "theta0: equals the target theta_f (V = 0 at the start: nothing to control)."
+        )
+    if uncertainty is not None and not isinstance(uncertainty, UncertaintyModel):
+        raise ValueError(
+            f"uncertainty: must be an UncertaintyModel, got {type(uncertainty).__name__}."
+        )
+    if uncertainty is not None and not (uncertain and samples > 0):
+        raise ValueError(
+            "uncertainty: draws the actual pendulums of robust tuning, so it needs "
+            f"uncertain=True and samples > 0 (got uncertain={uncertain}, samples={samples})."
+        )
     batched = False
     if uncertain:
         if samples > 0:
-            p_actual = sample_actual_pendulums(n, samples, seed)
+            if uncertainty is not None:
+                p_actual = uncertainty.sample(jax.random.PRNGKey(seed), p, samples)[1]
+            elif pc is not None:
+                p_actual = sample_actual_pendulums(n, samples, seed)
+            else:
+                raise ValueError(
+                    "uncertainty: robust tuning (samples > 0) of a pendulum of one's own needs "
+                    "an UncertaintyModel to draw its actual pendulums from (the default, the "
+                    "paper's densities, is for the paper's L-bodies)."
+                )
             batched = True
         elif p_actual is None:
+            if pc is None:
+                raise ValueError(
+                    "p_actual: an uncertain problem for a pendulum of one's own needs the "
+                    "actual pendulum p_actual, or uncertainty= with samples > 0."
+                )
             p_actual = pc.p_actual
+        elif not isinstance(p_actual, Pendulum) or p_actual.n != n:
+            got = p_actual.n if isinstance(p_actual, Pendulum) else type(p_actual).__name__
+            raise ValueError(f"p_actual: must be a Pendulum of n = {n} bodies, got {got}.")
     else:
         p_actual = None
+    if delta is None:  # the controller's guard; with none, the default one's (as the paper's)
+        default = controller is None
+        delta = (LyapunovController(QuadraticLyapunov(theta_f)) if default else controller).delta
     return TuningProblem(
-        p=pc.p,
+        p=p,
         p_actual=p_actual,
-        theta0=pc.theta0,
-        theta_f=jnp.full((n,), pc.theta_final),
+        theta0=theta0,
+        theta_f=theta_f,
         ts=jnp.linspace(0.0, t1, n_save),
-        delta=jnp.asarray(pc.controller.delta if delta is None else delta, jnp.float64),
+        delta=jnp.asarray(delta, jnp.float64),
         t1=float(t1),
         uncertain=bool(uncertain),
         batched=batched,
-        rtol=float(rtol if rtol is not None else (pc.rtol if uncertain else TUNE_RTOL)),
-        atol=float(atol if atol is not None else (pc.atol_uncertain if uncertain else TUNE_ATOL)),
+        rtol=float(rtol if rtol is not None else (UNCERTAIN_RTOL if uncertain else TUNE_RTOL)),
+        atol=float(atol if atol is not None else (UNCERTAIN_ATOL if uncertain else TUNE_ATOL)),
         max_steps=int(max_steps),
         dt0=float(dt0 if dt0 is not None else (1e-6 if uncertain else 1e-4)),
         mode=mode,
         kappa_peak=float(kappa_peak),
         kappa_singular=float(kappa_singular),
         checkpoints=_checkpoints(checkpoints, batched, max_steps),
+        controller=controller,
     )
+
+
+def start_gains(problem: TuningProblem) -> dict[str, float]:
+    """Where `tune` starts by default: the a1, a2, a12 of the problem's `controller` (its
+    alpha is tied unless `init_gains` names one); {} for the paper's shortcut (the paper's
+    gains)."""
+    if problem.controller is None:
+        return {}
+    V = problem.controller.V
+    return {k: float(getattr(V, k)) for k in ("a1", "a2", "a12")}
 
 
 def _checkpoints(checkpoints, batched: bool, max_steps: int) -> int | None:
@@ -223,6 +333,8 @@ def _adjoint(problem: TuningProblem):
 
 def _solve_one(gains, problem: TuningProblem, p_actual) -> Trajectory:
     ctrl, smc = controllers(gains, problem.theta_f, problem.delta)
+    if problem.controller is not None:  # the user's N, guard, method, band; the tuned V
+        ctrl = eqx.tree_at(lambda c: (c.V, c.delta), problem.controller, (ctrl.V, ctrl.delta))
     z = jnp.zeros(problem.p.n)
     if problem.uncertain:
         loop = CoupledLoop(problem.p, p_actual, ctrl, smc, integrals=True, certificate=False)

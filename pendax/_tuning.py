@@ -23,6 +23,7 @@ from ._objectives import (
     TuningProblem,
     check_weights,
     make_objective,
+    start_gains,
     value_and_grad,
 )
 
@@ -111,8 +112,8 @@ def tune(
     progress: bool = True,
 ) -> TuningResult:
     r"""Minimise the weighted objective over the gains `names` from `init_gains` (missing
-    gains: the paper's a1 = a2 = 1, a12 = 0.5, α tied, k = 10, ε = 1e-4, β = 1e5); the
-    others stay fixed (an untuned `a12` keeps its ratio ρ = a12/√(a1a2)).
+    gains: those of the problem's `controller`, `start_gains`, else the paper's a1 = a2 = 1,
+    a12 = 0.5, α tied, k = 10, ε = 1e-4, β = 1e5); the others stay fixed (an untuned `a12` keeps its ratio ρ = a12/√(a1a2)).
 
     `optimizer`: "adam" (default, `optax.adam(lr)` on the coordinates z of `GainMap`),
     "lbfgs" (`optax.lbfgs()` with its zoom line search; `lr` unused) or any optax
@@ -133,7 +134,7 @@ def tune(
     if not names:
         raise ValueError("names: tune at least one gain.")
     gm = GainMap(free_alpha, bounds)
-    zfull = gm.to_z(dict(init_gains or {}))
+    zfull = gm.to_z({**start_gains(problem), **dict(init_gains or {})})
     check_weights(weights, problem)
     scales = None
     if normalize:

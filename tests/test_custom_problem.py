@@ -1,0 +1,173 @@
+"""`make_problem` for a pendulum of one's own (issue 25): the 4-body polygon pendulum of
+`helpers.polygon_pendulum` (not the paper's), swung towards 3π/4 for every body by its own
+`LyapunovController` (a1 = 2, a2 = 1, a12 = 0.8), over T = 0.75 s (past its arrival on A = 0,
+so the sliding guard's hand-over is inside the horizon).
+
+The objective's gradient against central finite differences, its terms against what
+`simulate` gives for the same gains, `tune` starting from the controller's gains, and the
+`ValueError`s that name the argument at fault; and the paper's cases as the shortcut for the
+same problem given part by part."""
+
+import jax
+import numpy as np
+import pytest
+import scipy.integrate
+from helpers import polygon_pendulum
+
+import pendax as px
+from pendax._objectives import TUNE_ATOL, TUNE_RTOL, start_gains
+
+# slow: compiling the reverse-mode objective of a new problem structure takes 20-100 s on two
+# cores; one xdist worker for the module, so its fixtures are computed once
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("custom_problem")]
+
+TARGET, T = 3 * np.pi / 4, 0.75
+GAINS = dict(a1=2.0, a2=1.0, a12=0.8)
+WEIGHTS = {"effort": 1.0, "terminal": 1.0, "settle": 1.0, "peak": 1.0}
+
+
+def _controller(**gains):
+    return px.LyapunovController(px.QuadraticLyapunov(TARGET, n=4, **gains))
+
+
+@pytest.fixture(scope="module")
+def pendulum():
+    return polygon_pendulum(c_hat=0.01, d_hat=0.001)
+
+
+@pytest.fixture(scope="module")
+def problem(pendulum):
+    return px.make_problem(p=pendulum, controller=_controller(**GAINS), t1=T)
+
+
+@pytest.fixture(scope="module")
+def at_start(problem):
+    """`((value, aux), grad)` at the controller's gains, and the objective `J`."""
+    z0 = px.GainMap().to_z(start_gains(problem))
+    return z0, px.value_and_grad(problem, WEIGHTS)(z0), px.make_objective(problem, WEIGHTS)
+
+
+def test_the_problem_is_the_users(problem, pendulum):
+    assert problem.p is pendulum and problem.p_actual is None
+    np.testing.assert_array_equal(problem.theta_f, np.full(4, TARGET))
+    np.testing.assert_array_equal(problem.theta0, px.static_equilibrium(pendulum))
+    assert start_gains(problem) == GAINS
+    assert problem.controller is not None and problem.t1 == T
+    assert (problem.rtol, problem.atol) == (TUNE_RTOL, TUNE_ATOL)
+    # the same problem with the target given explicitly (and the controller's agreeing)
+    same = px.make_problem(p=pendulum, theta_f=TARGET, controller=_controller(**GAINS), t1=T)
+    np.testing.assert_array_equal(same.theta_f, problem.theta_f)
+
+
+def test_a_paper_case_is_the_shortcut_for_its_parts():
+    for case, n, kw in (
+        ("ii", 3, {}),
+        ("i", 2, dict(uncertain=True, p_actual=px.paper_pendulum(2))),
+    ):
+        short = px.make_problem(case, n, 0.5, **kw)
+        p = px.paper_pendulum(n)
+        parts = px.make_problem(
+            t1=0.5, p=p, theta0=px.static_equilibrium(p), theta_f=px.PAPER_CASES[case], **kw
+        )
+        leaves_s, tree_s = jax.tree_util.tree_flatten(short)
+        leaves_p, tree_p = jax.tree_util.tree_flatten(parts)
+        assert tree_s == tree_p
+        for a, b in zip(leaves_s, leaves_p, strict=True):
+            np.testing.assert_array_equal(a, b)
+        assert short.controller is None
+
+
+def test_gradient_matches_central_differences(at_start):
+    z0, ((value, aux), grad), J = at_start
+    assert bool(aux["ok"])
+    v, _ = J(z0)
+    assert abs(float(v) - float(value)) <= 1e-9 * abs(float(value))
+    h = 1e-4  # in the GainMap's coordinates z
+    for nm in ("a1", "a2", "a12"):
+        fd = (float(J({**z0, nm: z0[nm] + h})[0]) - float(J({**z0, nm: z0[nm] - h})[0])) / (2 * h)
+        # measured: a1 5e-9, a2 9e-7, a12 8.9e-6 relative (grads 452, -659, 92)
+        assert abs(float(grad[nm]) - fd) <= 1e-4 * abs(fd), (nm, float(grad[nm]), fd)
+        assert abs(fd) > 10.0
+
+
+def test_objective_equals_what_simulate_gives(problem, pendulum, at_start):
+    z0, ((value, aux), _), _ = at_start
+    g = px.GainMap().to_gains(z0)
+    ctrl = _controller(a1=g["a1"], a2=g["a2"], a12=g["a12"], alpha=g["alpha"])
+    fine = np.linspace(0.0, T, 3001)  # every 10th point is the problem's 301-point grid
+    np.testing.assert_array_equal(fine[::10], problem.ts)
+    r = px.simulate(pendulum, ctrl, problem.theta0, t1=T, ts=fine, rtol=TUNE_RTOL, atol=TUNE_ATOL)
+    assert bool(r.success) and float(np.max(np.asarray(r.slide))) == 1.0  # reaches A = 0
+    t, Qc, V = (np.asarray(x) for x in (r.t, r.Q_c, r.V))
+    e = np.asarray(r.theta[-1]) - TARGET
+    q = np.abs(Qc[::10])
+    from_sim = {
+        "effort": scipy.integrate.simpson(np.sum(Qc**2, axis=1), x=t),
+        "settle": scipy.integrate.simpson(t * V, x=t),
+        "terminal": e @ e,
+        "peak": q.max() + np.log(np.sum(np.exp(q - q.max()))),  # kappa_peak = 1
+    }
+    # measured: effort 3.9e-6 (Simpson's rule across the hand-over's torque drop at A = 0),
+    # settle 3e-12, terminal 1e-13, peak 5e-10; the bounds are 10x those (1e-10 at least)
+    bounds = {"effort": 4e-5, "settle": 1e-10, "terminal": 1e-10, "peak": 5e-9}
+    for k, b in bounds.items():
+        got = float(aux["terms"][k])
+        assert abs(from_sim[k] - got) <= b * abs(got), (k, from_sim[k], got)
+    total = sum(WEIGHTS[k] * from_sim[k] for k in WEIGHTS)
+    assert abs(total - float(value)) <= 4e-5 * abs(float(value))
+
+
+def test_tune_starts_from_the_controllers_gains(problem, at_start):
+    res = px.tune(problem, WEIGHTS, steps=2, progress=False)
+    assert res.initial_gains["a1"] == pytest.approx(2.0, rel=1e-12)
+    assert res.initial_gains["a12"] == pytest.approx(0.8, rel=1e-12)
+    # measured: 4 -> 3.964 -> 3.938 (normalised: 1 per term at the start)
+    assert res.initial_objective == pytest.approx(4.0, rel=1e-12)
+    assert res.objective < res.initial_objective
+    assert [h["objective"] for h in res.history] == sorted(
+        (h["objective"] for h in res.history), reverse=True
+    )
+
+
+def test_uncertainty_model_draws_around_the_users_pendulum(pendulum):
+    model = px.UncertaintyModel({"m": px.Uniform(0.9 * pendulum.m, 1.1 * pendulum.m)})
+    prob = px.make_problem(
+        p=pendulum, controller=_controller(**GAINS), t1=T, uncertain=True, samples=3,
+        uncertainty=model, seed=5,
+    )  # fmt: skip
+    assert prob.batched and prob.uncertain and prob.p_actual.m.shape == (3, 4)
+    want = model.sample(jax.random.PRNGKey(5), pendulum, 3)[1]
+    np.testing.assert_array_equal(prob.p_actual.m, want.m)
+    np.testing.assert_array_equal(prob.p_actual.l, np.broadcast_to(pendulum.l, (3, 4)))
+    first = jax.tree_util.tree_map(lambda x: x[0], want)
+    one = px.make_problem(p=pendulum, t1=T, theta_f=TARGET, uncertain=True, p_actual=first)
+    assert not one.batched and one.p_actual.m.shape == (4,)
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(theta0=np.zeros(3)), r"theta0: expected shape \(4,\)"),
+        (dict(theta0=[0.0, np.inf, 0.0, 0.0]), "theta0: must be finite"),
+        (dict(theta0=np.full(4, TARGET)), "theta0: equals the target theta_f"),
+        (dict(theta_f=np.ones(5), controller=None), r"theta_f: expected shape \(4,\)"),
+        (dict(theta_f=1.0), "theta_f: .* differs from the controller's target"),
+        (dict(n=10), "n: 10 bodies, but the pendulum p has n = 4"),
+        (dict(controller="V"), "controller: must be a LyapunovController"),
+        (dict(controller=px.paper_case("i", n=3).controller), "controller: its target theta_f"),
+        (
+            dict(controller=px.LyapunovController(px.CustomLyapunov(lambda a, b: a @ a, 1.0))),
+            "controller.V must be a QuadraticLyapunov, got CustomLyapunov",
+        ),
+        (dict(uncertain=True), "p_actual: an uncertain problem for a pendulum of one's own"),
+        (dict(uncertain=True, samples=4), "uncertainty: robust tuning"),
+        (dict(uncertainty=px.paper_uncertainty(4)), "uncertainty: .* needs uncertain=True"),
+        (dict(uncertain=True, p_actual=px.paper_pendulum(3)), "p_actual: must be a Pendulum of"),
+        (dict(p="pendulum"), "p: must be a Pendulum"),
+        (dict(case="iv"), "case: must be one of"),
+    ],
+)
+def test_bad_input_names_the_argument(pendulum, kwargs, match):
+    base = dict(p=pendulum, controller=_controller(**GAINS), t1=T)
+    with pytest.raises(ValueError, match=match):
+        px.make_problem(**{**base, **kwargs})
