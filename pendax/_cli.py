@@ -12,6 +12,7 @@ import argparse
 import contextlib
 import json
 import os
+import shlex
 import sys
 import time
 from pathlib import Path
@@ -21,6 +22,7 @@ import numpy as np
 from ._cache import enable_compilation_cache
 from ._control import GUARDS
 from ._outputs import prepare_folder, run_metadata, stream_records, write_atomic, write_json
+from ._uncertainty import UncertaintySpec, parse_uncertainty
 
 NOMINAL_UNITS = {
     "t": "s", "theta": "rad", "thetadot": "rad/s", "Qc": "N m", "V": "V of Eq. (35) (J-like)",
@@ -33,7 +35,9 @@ UNCERTAIN_UNITS = {
     "beta": "N m (Eq. 44)", "densities_actual": "kg/m^3", "wall_time_s": "s",
 }  # fmt: skip
 SWEEP_UNITS = {
-    "param_density": "kg/m^3", "max_abs_e, bound_e, final_error": "rad",
+    "param_density": "kg/m^3", "param_m": "kg", "param_J": "kg m^2", "param_l": "m",
+    "param_b": "1 (CM ratio)", "param_psi": "rad", "param_c_hat": "N m s/rad",
+    "param_d_hat": "N m s^3/rad^3", "max_abs_e, bound_e, final_error": "rad",
     "max_abs_edot, bound_edot": "rad/s", "peak_abs_Qu": "N m", "beta, beta_required": "N m",
     "wall_time_s": "s",
 }  # fmt: skip
@@ -288,6 +292,29 @@ def _init_distributed(args) -> None:
         jax.distributed.initialize()
 
 
+def _sweep_specs(args) -> tuple[list[UncertaintySpec], float | None]:
+    """The `--uncertainty` specs, `--halfwidth` (default 150 kg/m^3 when neither is given) as
+    the density's, and that half-width (None if the density comes from `--uncertainty`)."""
+    specs = list(args.uncertainty or [])
+    if specs and args.halfwidth is None:
+        return specs, None
+    hw = 150.0 if args.halfwidth is None else args.halfwidth
+    return [UncertaintySpec.parse(f"density=uniform:±{hw!r}"), *specs], hw
+
+
+def _rerun_command(args, specs, delta: float) -> str:
+    """The `pendax sweep` command (without --out) that reruns this sweep's samples."""
+    cmd = ["pendax", "sweep", "--samples", str(args.samples), "--seed", str(args.seed), "--case",
+           args.case, "--n", str(args.n), "--start", args.start, "--guard", args.guard,
+           "--delta", repr(delta), "--t1", repr(args.t1), "--rtol", repr(args.rtol), "--atol",
+           repr(args.atol)]  # fmt: skip
+    if args.chunk is not None:
+        cmd += ["--chunk", str(args.chunk)]
+    for sp in specs:
+        cmd += ["--uncertainty", sp.token]
+    return shlex.join(cmd)
+
+
 def _sweep(args) -> int:
     _init_distributed(args)
     import jax
@@ -298,14 +325,19 @@ def _sweep(args) -> int:
 
     log = _Log(args.quiet)
     lead = jax.process_index() == 0
+    case = px.paper_case(args.case, n=args.n, start=args.start, delta=args.delta,
+                         guard=args.guard)  # fmt: skip
+    specs, halfwidth = _sweep_specs(args)
+    try:
+        model = parse_uncertainty(specs, case.p)
+    except ValueError as err:
+        raise ValueError(f"--uncertainty {err}") from None
     out = prepare_folder(args.out, args.force) if lead else Path(args.out)
-    case = px.paper_case(args.case)
-    model = px.paper_uncertainty(case.p.n, args.halfwidth)
     per, devices, n_chunks = sweep_plan(args.samples, args.chunk, jax.local_device_count())
     log(
-        f"sweep: {args.samples} samples, case ({args.case}), density 7850 ± {args.halfwidth} "
-        f"kg/m^3, seed {args.seed}; {n_chunks} chunk(s) of {per} samples on each of "
-        f"{devices} device(s), {jax.process_count()} process(es)"
+        f"sweep: {args.samples} samples, case ({args.case}), n = {args.n}, "
+        f"{'; '.join(sp.token for sp in specs)}, seed {args.seed}; {n_chunks} chunk(s) of {per} "
+        f"samples on each of {devices} device(s), {jax.process_count()} process(es)"
     )
     log("sweep: nominal solve (dense output), then compiling the per-device program")
 
@@ -320,14 +352,18 @@ def _sweep(args) -> int:
     with records as append:
         res = px.sweep(
             case.p, case.controller, case.smc, case.theta0, model, args.samples, args.seed,
-            t1=args.t1, chunk_size=args.chunk, callback=on_chunk,
+            t1=args.t1, rtol=args.rtol, atol=args.atol, chunk_size=args.chunk, callback=on_chunk,
             sink=lambda chunk: append(chunk.records()),
         )  # fmt: skip
     if not lead:
         return 0
-    summary = {"case": args.case, "seed": args.seed, "t1": args.t1,
-               "density_halfwidth": args.halfwidth, "chunk": args.chunk, **res.summary(),
-               "meta": run_metadata(SWEEP_UNITS, args.command_line)}  # fmt: skip
+    delta = float(case.controller.delta)
+    summary = {"case": args.case, "n": args.n, "start": args.start, "guard": args.guard,
+               "delta": delta, "seed": args.seed, "t1": args.t1, "rtol": args.rtol,
+               "atol": args.atol, "chunk": args.chunk, "density_halfwidth": halfwidth,
+               "uncertainty_options": [sp.token for sp in specs],
+               "uncertainty": model.to_json(), "rerun": _rerun_command(args, specs, delta),
+               **res.summary(), "meta": run_metadata(SWEEP_UNITS, args.command_line)}  # fmt: skip
     write_json(out / "summary.json", summary, out)
     if not args.no_figures:
         from . import plots as pl
@@ -338,7 +374,7 @@ def _sweep(args) -> int:
         worst = summary["worst_sample"]  # None if no sample succeeded
         if worst is not None:
             w = worst["index"]
-            pa = case.p.with_densities(np.asarray(worst["density"]), px.PAPER_DENSITY)
+            pa = model.actual(case.p, {k: np.asarray(worst[k]) for k in model.dists})
             u = px.simulate_uncertain(case.p, pa, case.controller, case.smc, case.theta0,
                                       t1=args.t1)  # fmt: skip
             write_atomic(out / "worst_sample_tracking.png", lambda tmp: pl.plot_tracking(
@@ -432,6 +468,13 @@ def _seed(x: str) -> int:
     return v
 
 
+def _uncertainty_spec(x: str) -> UncertaintySpec:
+    try:
+        return UncertaintySpec.parse(x)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
 def _common(sp, out_default: str) -> None:
     sp.add_argument("--out", default=out_default, help=f"results folder (default {out_default}); "
                     "refused if it holds anything, unless --force")  # fmt: skip
@@ -485,21 +528,50 @@ def build_parser() -> argparse.ArgumentParser:
                    help="show diffrax's progress meter in an extra, untimed solve")  # fmt: skip
     r.set_defaults(func=_reproduce)
     w = sub.add_parser(
-        "sweep", help="Monte-Carlo sweep over uncertain densities (Sect. 4.2 at scale)",
-        description="Monte-Carlo sweep over uncertain densities (Sect. 4.2 at scale). Writes to "
-        "--out: samples.npy, one record per sample (fields param_density, success, max_abs_e, "
-        "max_abs_edot, within_bounds, max_norm_s, beta_required, peak_abs_Qu, final_error, "
-        "steps; load with numpy.load(path, mmap_mode='r')), streamed to disk chunk by chunk so "
-        "memory is bounded by the chunk whatever --samples; summary.json; histograms.png and "
-        "worst_sample_tracking.png.",
+        "sweep", help="Monte-Carlo sweep over uncertain actual pendulums (Sect. 4.2 at scale)",
+        description="Monte-Carlo sweep over uncertain actual pendulums (Sect. 4.2 at scale): "
+        "the paper's case on n L-bodies, each sample an actual pendulum drawn from "
+        "--uncertainty (default: density 7850 ± 150 kg/m^3 per body, the paper's) and run under "
+        "the nominal controller and the sliding-mode add-on. Writes to --out: samples.npy, one "
+        "record per sample (fields param_<field> for every uncertain field, per body; success, "
+        "max_abs_e, max_abs_edot, within_bounds (False for a failed sample), max_norm_s, "
+        "beta_required, peak_abs_Qu, final_error, steps; load with numpy.load(path, "
+        "mmap_mode='r')), streamed to disk chunk by chunk so memory is bounded by the chunk "
+        "whatever --samples; summary.json (with the resolved uncertainty and the 'rerun' "
+        "command); histograms.png and worst_sample_tracking.png.",
     )  # fmt: skip
     w.add_argument("--samples", type=_count, default=1000, help="number of actual pendulums")
     w.add_argument("--seed", type=_seed, default=0, help="sample i is drawn from fold_in(seed, i)")
     w.add_argument("--case", choices=["i", "ii", "iii"], default="i", help="the paper's case")
+    w.add_argument("--n", type=_count, default=10,
+                   help="number of bodies (default 10, the paper's)")  # fmt: skip
+    w.add_argument("--start", choices=["equilibrium", "zero"], default="equilibrium",
+                   help="start at rest in the stable static equilibrium (paper) or at theta = 0")  # fmt: skip
+    w.add_argument("--guard", choices=GUARDS, default="slide",
+                   help="how the controller treats the A = 0 layer (as for reproduce; default "
+                   "slide)")  # fmt: skip
+    w.add_argument("--delta", type=_nonneg, default=None,
+                   help="A = 0 guard of the controller (default 1e-15)")  # fmt: skip
     _common(w, "results/sweep")
     w.add_argument("--t1", type=_positive, default=25.0, help="final time (s), default 25")
-    w.add_argument("--halfwidth", type=_positive, default=150.0,
-                   help="density uniform in 7850 ± this (kg/m^3), default 150")  # fmt: skip
+    w.add_argument("--rtol", type=_positive, default=1e-7,
+                   help="relative tolerance of each sample's tracking-error solve (default 1e-7)")  # fmt: skip
+    w.add_argument("--atol", type=_positive, default=1e-14,
+                   help="absolute tolerance of the tracking-error state (default 1e-14, for "
+                   "errors of ~1e-10 rad)")  # fmt: skip
+    w.add_argument("--uncertainty", action="append", type=_uncertainty_spec, default=None,
+                   metavar="FIELD=DIST",
+                   help="draw the actual pendulums' FIELD (density, m, J, l, b, psi, c_hat, "
+                   "d_hat; per body) from DIST: uniform:±W (nominal ± W; +-W too), uniform:±P%% "
+                   "(nominal ± P %%, P < 100), uniform:LOW,HIGH, or normal:MEAN,STD (truncated at "
+                   "0 for density, m, J, l, b, c_hat and d_hat, so no draw is non-physical). "
+                   "Repeat for more fields, once a field; the others keep their nominal values "
+                   "(the nominal density is 7850 kg/m^3, m and J scale with it). Example: "
+                   "--uncertainty l=uniform:±5%% --uncertainty density=normal:7850,50")  # fmt: skip
+    w.add_argument("--halfwidth", type=_positive, default=None,
+                   help="density uniform in 7850 ± this (kg/m^3): short for --uncertainty "
+                   "density=uniform:±W (not with --uncertainty density=...); default 150 when no "
+                   "--uncertainty is given")  # fmt: skip
     w.add_argument("--chunk", type=_count, default=None,
                    help="samples per device and chunk, the unit of progress (default 64); a "
                    "sample's numbers never depend on it, nor on the sample, device or process "
@@ -547,10 +619,19 @@ def _check_args(ap, args, argv) -> None:
     for tok in argv:
         if tok.startswith("--"):
             name = tok.split("=", 1)[0]
-            if name in seen:
+            if name in seen and name != "--uncertainty":  # one --uncertainty a field
                 ap.error(f"{name} given more than once")
             seen.add(name)
     if args.command == "sweep":
+        fields = {}
+        for sp in args.uncertainty or []:
+            if sp.field in fields:
+                ap.error(f"--uncertainty {sp.token}: {sp.field} given twice (also "
+                         f"{fields[sp.field]})")  # fmt: skip
+            fields[sp.field] = sp.token
+        if args.halfwidth is not None and "density" in fields:
+            ap.error(f"--halfwidth and --uncertainty {fields['density']} both set the density; "
+                     "give one")  # fmt: skip
         given = [args.num_processes is not None, args.process_id is not None]
         if args.coordinator is None and any(given):
             ap.error("--num-processes/--process-id need --coordinator")

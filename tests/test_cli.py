@@ -2,13 +2,16 @@
 
 import json
 import os
+import shlex
 import subprocess
 import sys
 
+import jax
 import numpy as np
 import pytest
 
-from pendax._cli import main
+import pendax as px
+from pendax._cli import _sweep_specs, build_parser, main
 from pendax._outputs import MANIFEST, prepare_folder, stream_records
 from pendax._sweeps import SweepChunk
 
@@ -186,3 +189,106 @@ def test_the_compilation_cache_serves_a_second_run_and_changes_nothing(tmp_path)
     second = run("second")
     assert sorted(p.name for p in cache.iterdir()) == written
     assert first == off and second == off
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--uncertainty", "mass=uniform:±5%"], "argument --uncertainty: 'mass=uniform:±5%': "
+         "unknown field 'mass'"),
+        (["--uncertainty", "l=uniform:±100%"], "a relative width must be below 100 %"),
+        (["--uncertainty", "l=normal:0.57,-0.01"], "the std must be positive, got -0.01"),
+        (["--uncertainty", "l=uniform:0.6,0.5"], "needs LOW < HIGH"),
+        (["--uncertainty", "density=uniform:-10,8000"], "density is positive (> 0), but LOW"),
+        (["--uncertainty", "l=normal:0,0.01"], "l is positive (> 0), but the mean is 0"),
+        (["--uncertainty", "l=±5%", "--uncertainty", "l=±1%"], "l given twice"),
+        (["--halfwidth", "100", "--uncertainty", "density=±5%"],
+         "--halfwidth and --uncertainty density=±5% both set the density; give one"),
+        (["--n", "0"], "argument --n: must be a positive integer"),
+        (["--rtol", "0"], "argument --rtol: must be positive"),
+        (["--guard", "clip"], "argument --guard: invalid choice"),
+        (["--start", "up"], "argument --start: invalid choice"),
+    ],
+)  # fmt: skip
+def test_bad_sweep_options_are_refused_before_any_compute(argv, message, capsys, tmp_path):
+    """argparse errors (exit 2, one error line naming the token); no results folder made."""
+    out = tmp_path / "never"
+    with pytest.raises(SystemExit) as exc:
+        main(["sweep", "--samples", "2", "--out", str(out), *argv])
+    assert exc.value.code == 2
+    lines = [ln for ln in capsys.readouterr().err.splitlines() if "error:" in ln]
+    assert len(lines) == 1 and message in lines[0], lines
+    assert not out.exists()
+
+
+def test_an_uncertainty_reaching_a_non_physical_value_is_refused(capsys, tmp_path):
+    """A width about the nominal value is checked against the nominal pendulum (after argparse,
+    before any folder or compute): one line, exit status 2."""
+    out = tmp_path / "never"
+    assert main(["sweep", "--n", "3", "--out", str(out), "--uncertainty", "l=uniform:±0.6"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["pendax: error: --uncertainty 'l=uniform:±0.6': l is positive (> 0), but "
+                   "nominal - width is -0.0299123 (body 1)."]  # fmt: skip
+    assert not out.exists()
+
+
+def test_halfwidth_is_the_density_shortcut():
+    ap = build_parser()
+    tokens = lambda *a: [sp.token for sp in _sweep_specs(ap.parse_args(["sweep", *a]))[0]]
+    assert tokens() == ["density=uniform:±150.0"]  # the paper's, when nothing is given
+    assert tokens("--halfwidth", "100") == ["density=uniform:±100.0"]
+    assert tokens("--halfwidth", "100", "--uncertainty", "l=±1%") == [
+        "density=uniform:±100.0", "l=±1%"
+    ]  # fmt: skip
+    assert tokens("--uncertainty", "l=±1%") == ["l=±1%"]  # the density stays nominal
+    assert _sweep_specs(ap.parse_args(["sweep", "--uncertainty", "l=±1%"]))[1] is None
+
+
+def test_sweep_any_uncertainty_from_the_command_line(tmp_path, capsys, monkeypatch):
+    """`pendax sweep --n 3 --uncertainty ...` (three fields, one normal), start at zero, its own
+    rtol: samples.npy holds every sampled field inside its range, the engine got the options,
+    and the summary alone reruns the sweep: its resolved model draws the samples' bits, and its
+    `rerun` command writes the same samples.npy."""
+    calls = []
+    real = px.sweep
+    monkeypatch.setattr(px, "sweep", lambda *a, **k: calls.append((a, k)) or real(*a, **k))
+    out = tmp_path / "sweep"
+    argv = ["sweep", "--samples", "4", "--t1", "1", "--n", "3", "--seed", "5", "--start", "zero",
+            "--rtol", "1e-6", "--uncertainty", "l=uniform:±5%", "--uncertainty",
+            "density=normal:7850,50", "--uncertainty", "c_hat=uniform:0.005,0.02", "--out",
+            str(out), "--quiet"]  # fmt: skip
+    assert main(argv) == 0
+    ((args, kw),) = calls
+    np.testing.assert_array_equal(args[3], np.zeros(3))  # theta0 of --start zero
+    assert kw["rtol"] == 1e-6 and kw["atol"] == 1e-14 and kw["t1"] == 1.0
+    z = np.load(out / "samples.npy")
+    s = json.loads((out / "summary.json").read_text())
+    assert [k for k in z.dtype.names if k.startswith("param_")] == [
+        "param_c_hat", "param_density", "param_l"
+    ]  # fmt: skip
+    l0 = np.asarray(px.paper_pendulum(3).l)
+    assert z["param_l"].shape == (4, 3)
+    assert np.all((z["param_l"] >= 0.95 * l0) & (z["param_l"] <= 1.05 * l0))
+    assert np.all((z["param_c_hat"] >= 0.005) & (z["param_c_hat"] <= 0.02))
+    assert np.all(z["param_density"] > 0) and np.all(np.abs(z["param_density"] - 7850) < 500)
+    assert s["n"] == 3 and s["start"] == "zero" and s["rtol"] == 1e-6 and s["atol"] == 1e-14
+    assert s["density_halfwidth"] is None
+    assert s["uncertainty_options"] == ["l=uniform:±5%", "density=normal:7850,50",
+                                        "c_hat=uniform:0.005,0.02"]  # fmt: skip
+    u = s["uncertainty"]["dists"]
+    assert u["density"] == {"distribution": "normal", "mean": 7850.0, "std": 50.0,
+                            "low": np.finfo(float).tiny, "high": None}  # fmt: skip
+    assert u["l"]["low"] == (l0 - l0 * 5 / 100).tolist() and u["c_hat"]["high"] == 0.02
+    assert s["within_bounds_fraction"] == z["within_bounds"].mean()
+    model = px.UncertaintyModel.from_json(s["uncertainty"])
+    vals, _ = model.sample(jax.random.PRNGKey(s["seed"]), px.paper_pendulum(s["n"]), s["samples"])
+    for k, v in vals.items():
+        np.testing.assert_array_equal(z[f"param_{k}"], v, err_msg=k)
+    assert (out / "worst_sample_tracking.png").stat().st_size > 0
+    rerun = shlex.split(s["rerun"])
+    assert rerun[:2] == ["pendax", "sweep"]
+    assert main([*rerun[1:], "--out", str(tmp_path / "rerun"), "--no-figures", "--quiet"]) == 0
+    again = np.load(tmp_path / "rerun" / "samples.npy")
+    assert again.dtype == z.dtype
+    for k in z.dtype.names:
+        np.testing.assert_array_equal(again[k], z[k], err_msg=k)
