@@ -133,3 +133,17 @@ def test_free_run_bad_input_is_refused_before_compute():
         px.simulate(p, None, THETA0, np.array([0, np.nan, 0, 0]), t1=1.0)
     with pytest.raises(ValueError, match="t1: must be positive"):
         px.simulate(p, None, THETA0, t1=-1.0)
+
+
+def test_controlled_run_energy_follows_the_torques_power(damped):
+    # the same fields on a controlled run: dE/dt = thetadot . Q_c - dissipation
+    V = px.QuadraticLyapunov(3 * np.pi / 4, a1=2.0, a2=1.0, a12=0.8, n=4)
+    r = px.simulate(damped, px.LyapunovController(V), THETA0, t1=0.5, dt_save=1e-3, **TIGHT)
+    assert bool(r.success)
+    t, E = np.asarray(r.t), np.asarray(r.energy)
+    power = np.sum(np.asarray(r.thetadot) * np.asarray(r.Q_c), axis=1) - np.asarray(r.dissipation)
+    gained = scipy.integrate.simpson(power, x=t)
+    # measured: 1.7e-11 of the 7.3 J that torque and hinges take out over 0.5 s (535 steps); the
+    # bound is 10x that
+    assert abs(gained) > 1.0
+    assert abs(E[-1] - E[0] - gained) <= 1.7e-10 * abs(gained), (E[-1] - E[0], gained)
