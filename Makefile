@@ -31,7 +31,7 @@ NO_PYTHON := $(NEED_PYTHON) and none was found (tried python3.14, python3.13, py
 # an existing venv whose Python is < 3.12 or no longer runs is rebuilt
 VENV_STALE := $(shell [ -e $(VENV) ] && ! $(PY) $(PY_OK) >/dev/null 2>&1 && echo stale)
 
-.PHONY: venv reproduce reproduce-all test test-fast lint bench bench-quick clean FORCE
+.PHONY: venv reproduce reproduce-all test test-fast lint docs docs-serve bench bench-quick clean FORCE
 
 $(VENV)/.installed: pyproject.toml $(CONSTRAINTS) $(if $(VENV_STALE),FORCE)
 	@if ! $(PY) $(PY_OK) >/dev/null 2>&1; then \
@@ -47,7 +47,7 @@ $(VENV)/.installed: pyproject.toml $(CONSTRAINTS) $(if $(VENV_STALE),FORCE)
 	  $(PYTHON) -m venv $(VENV) || { rm -rf $(VENV); echo "'$(PYTHON) -m venv' failed;" \
 	    "on Debian/Ubuntu: apt install python3.X-venv" >&2; exit 1; }; fi
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet $(if $(CONSTRAINTS),-c $(CONSTRAINTS)) -e '.[test]'
+	$(PY) -m pip install --quiet $(if $(CONSTRAINTS),-c $(CONSTRAINTS)) -e '.[test,docs]'
 	touch $@
 
 FORCE:
@@ -73,6 +73,14 @@ lint: venv
 	$(PY) -m ruff check pendax tests benchmarks notebooks
 	$(PY) -m ruff format --check pendax tests benchmarks
 
+# the documentation site in site/ (strict: a warning fails it; the notebooks are executed at
+# the suite's small sizes); docs-serve: live preview, the notebooks not executed again
+docs: venv
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict
+
+docs-serve: venv
+	PENDAX_DOCS_EXECUTE=0 NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs serve
+
 bench: venv
 	bash benchmarks/setup_baselines.sh $(PY)
 	$(PY) -m benchmarks $(ARGS)
@@ -81,4 +89,4 @@ bench-quick: venv
 	$(PY) -m benchmarks --quick $(ARGS)
 
 clean:
-	rm -rf $(VENV) results .pytest_cache
+	rm -rf $(VENV) results .pytest_cache site docs/notebooks .cache/mkdocs-jupyter
