@@ -265,6 +265,9 @@ class LyapunovController(eqx.Module):
         """The controller's quantities at one state (see `ControlDiagnostics`)."""
         theta = jnp.asarray(theta, dtype=jnp.float64)
         thetadot = jnp.asarray(thetadot, dtype=jnp.float64)
+        return _traced_once(self, p, theta, thetadot)
+
+    def _diagnostics(self, p, theta, thetadot) -> ControlDiagnostics:
         if self.N is None and use_chain(theta.shape[-1], self.method):
             return self._diagnostics_chain(p, theta, thetadot)
         M = mass_matrix(p, theta)
@@ -326,6 +329,15 @@ class LyapunovController(eqx.Module):
     ) -> Float[Array, " n"]:
         """$Q^C(\\theta, \\dot\\theta)$, Eq. (34) (Eq. 36 when `N is None`)."""
         return self.diagnostics(p, theta, thetadot).Q_c
+
+
+@eqx.filter_jit
+def _traced_once(controller, p, theta, thetadot) -> ControlDiagnostics:
+    # A solver evaluates the vector field many times per step (stages, Jacobian, dense output,
+    # saved diagnostics), and diffrax traces its step more than once: behind a jit the
+    # controller is traced once per signature and every further call reuses its jaxpr (one
+    # paper-case solve traced in 13.8 s before, see benchmarks/README.md). XLA inlines it.
+    return controller._diagnostics(p, theta, thetadot)
 
 
 class SlidingModeController(eqx.Module):
