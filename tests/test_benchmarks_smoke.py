@@ -108,16 +108,18 @@ def test_solvers_work_precision_tiny(tmp_path):
     compare at equal error; plus the equal-error interpolation on a made-up curve."""
     import pendax  # noqa: F401  (float64)
     from benchmarks import _harness as H
+    from benchmarks import _solver_cases as sc
+    from benchmarks import _workprecision as wp
     from benchmarks import bench_solvers as bs
     from benchmarks import stiff_problems as sp
 
-    front = bs._frontier([dict(success=True, error=e, time_s=t) for e, t in
+    front = wp._frontier([dict(success=True, error=e, time_s=t) for e, t in
                           [(1e-2, 1.0), (1e-4, 4.0), (1e-3, 5.0)]])  # fmt: skip
     assert front == [(1e-4, 4.0), (1e-2, 1.0)]
-    assert abs(bs._time_at(front, 1e-3) - 2.0) < 1e-12 and bs._time_at(front, 1e-5) is None
-    assert bs._time_at(front, 1.0) == 1.0
+    assert abs(wp._time_at(front, 1e-3) - 2.0) < 1e-12 and wp._time_at(front, 1e-5) is None
+    assert wp._time_at(front, 1.0) == 1.0
 
-    recs = bs.run(True, cases=[bs._stiff_case(sp.hires())], rtols=(1e-4, 1e-7), out_dir=tmp_path)
+    recs = bs.run(True, cases=[sc._stiff_case(sp.hires())], rtols=(1e-4, 1e-7), out_dir=tmp_path)
     for r in recs:
         assert not [k for k in H.REQUIRED_KEYS if k not in r], r["figure"]
     kv = next(r for r in recs if r["figure"] == "HIRES: best pendax vs Kvaerno5 at equal error")
