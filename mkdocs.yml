@@ -84,6 +84,7 @@ nav:
       - The uncertain system: notebooks/02_uncertain_system.ipynb
       - Tuning: notebooks/03_tuning.ipynb
       - Sweeps: notebooks/04_sweeps.ipynb
+      - A pendulum of one's own: notebooks/05_own_pendulum.ipynb
   - Reference:
       - pendax: api/pendax.md
       - pendax.solvers: api/solvers.md
