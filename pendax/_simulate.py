@@ -80,6 +80,9 @@ def decay_error(t: Array, V: Array, alpha: Array) -> Array:
     return jnp.where(jnp.all(jnp.isfinite(V), axis=-1), jnp.max(err, axis=-1), jnp.inf)
 
 
+_decay_error_jit = jax.jit(decay_error)
+
+
 def default_V_tol(rtol: float) -> float:
     """How far V may leave $V_0e^{-\\alpha t}$ before a run reports the constraint broken:
     max(50 rtol, 1e-4) (the sliding guard keeps it within max(50 rtol, 1e-6) on the paper's
@@ -98,8 +101,9 @@ def _constraint_message(err, tol) -> str:
 
 def _constraint_check(sol_t, V, controller, ss, rtol, V_tol):
     """`(V_error, V_tol)` of a run (`decay_error`, `default_V_tol` unless `V_tol` is given);
-    both arrays, as the results carry them."""
-    V_err = decay_error(sol_t, V, controller.V.alpha)
+    both arrays, as the results carry them. Taken on the padded grid (`_padded`: its padding
+    repeats the last point, which leaves the maximum unchanged), jitted for its shape."""
+    V_err = _decay_error_jit(sol_t, V, controller.V.alpha)
     V_tol = jnp.asarray(default_V_tol(getattr(ss, "rtol", rtol)) if V_tol is None else V_tol)
     return V_err, V_tol
 
@@ -156,12 +160,13 @@ def _check_controller(p: Pendulum, controller: LyapunovController, free: bool = 
         raise ValueError(f"controller.N: expected shape ({p.n}, {p.n}), got {jnp.shape(N)}.")
 
 
-def _save_times(t1: float, ts, dt_save: float) -> Array:
-    """The save grid: `ts` (checked: 1-d, increasing, within [0, t1]) or every `dt_save`."""
+def _save_times(t1: float, ts, dt_save: float) -> tuple[Array, int]:
+    """The save grid: `ts` (checked: 1-d, increasing, within [0, t1]) or every `dt_save`,
+    padded (`_padded`); returns it and the number of real points."""
     if ts is None:
         if not (np.isfinite(dt_save) and 0 < dt_save <= t1):
             raise ValueError(f"dt_save: must be positive and at most t1 = {t1}, got {dt_save}.")
-        return jnp.asarray(_default_ts(t1, dt_save), dtype=jnp.float64)
+        return _padded(_default_ts(t1, dt_save))
     c = np.asarray(ts, dtype=np.float64)
     if c.ndim != 1 or c.size == 0 or not np.all(np.isfinite(c)):
         raise ValueError(
@@ -169,7 +174,34 @@ def _save_times(t1: float, ts, dt_save: float) -> Array:
         )
     if np.any(np.diff(c) < 0) or c[0] < 0 or c[-1] > t1:
         raise ValueError(f"ts: must be non-decreasing and within [0, t1 = {t1}].")
-    return jnp.asarray(c)
+    return _padded(c)
+
+
+def _padded(c: np.ndarray) -> tuple[Array, int]:
+    """The grid `c` repeated at its last time up to a power-of-two length (at least 16): the
+    saved arrays' shapes are part of the compiled solve, so horizons and grids of the same
+    bucket (2,049 to 4,096 points: 20.48 s to 40.95 s every 0.01 s) share one program, with t1,
+    the tolerances and `dt0` as its inputs (`_traced`). The padding is cut off the results."""
+    k = int(c.size)
+    size = max(16, 1 << (k - 1).bit_length())
+    return jnp.asarray(np.concatenate([c, np.full(size - k, c[-1])]), dtype=jnp.float64), k
+
+
+def _traced(x):
+    """A float as an array, so that the jitted solve takes it as an input (a Python float is
+    static to `eqx.filter_jit`: each new value would compile a new program)."""
+    return None if x is None else jnp.asarray(x, dtype=jnp.float64)
+
+
+def _pid(rtol, atol, dtmax=None) -> diffrax.PIDController:
+    """diffrax's PID step control with traced tolerances and cap (`_traced`)."""
+    return diffrax.PIDController(rtol=_traced(rtol), atol=_traced(atol), dtmax=_traced(dtmax))
+
+
+def _cut(ts, ys, k):
+    """The saved times and values without the grid's padding (`_padded`), sliced on the host
+    (an eager slice of a new length would compile an XLA program of its own)."""
+    return jax.tree.map(lambda a: jnp.asarray(np.asarray(a)[:k]), (ts, ys))
 
 
 def _check_tolerances(rtol, atol, t1):
@@ -196,11 +228,13 @@ def _solve(loop, y0, t1, saveat, solver, ss, dt0, max_steps, progress):
     return sol, solver_stats(solver, sol)
 
 
-def _timed_solve(*args):
+def _timed_solve(loop, y0, t1, saveat, solver, ss, dt0, max_steps, progress):
     """The jitted solve, its work counters and its wall time (compilation included on a first
-    call)."""
+    call); `t1` and `dt0` go in traced (`_traced`)."""
     t0 = time.perf_counter()
-    sol, stats = _solve(*args)
+    sol, stats = _solve(
+        loop, y0, _traced(t1), saveat, solver, ss, _traced(dt0), max_steps, progress
+    )
     jax.block_until_ready(sol.ys)
     return sol, stats, time.perf_counter() - t0
 
@@ -290,6 +324,10 @@ def simulate(
     guarded layer (case iii: V off by 1.7e-2 after one such step at t ≈ 17.6 s; with the cap
     8e-6, at +30 % steps on case i, fewer on case iii).
 
+    `t1`, `rtol`, `atol`, `dtmax` and `dt0` are inputs of the compiled solve, not constants
+    of it: a new value does not compile a new program, nor does a new save grid of the same
+    power-of-two padded length (`_padded`; e.g. any t1 from 20.48 to 40.95 s at 0.01 s).
+
     **Returns:** a `NominalResult`.
     """
     _check_tolerances(rtol, atol, t1)
@@ -298,7 +336,7 @@ def simulate(
     solver = Rodas5P() if solver is None else solver
     if dtmax is not None and not (np.isfinite(dtmax) and dtmax > 0):
         raise ValueError(f"dtmax: must be positive (or None), got {dtmax}.")
-    ss = stepsize_controller or diffrax.PIDController(rtol=rtol, atol=atol, dtmax=dtmax)
+    ss = stepsize_controller or _pid(rtol, atol, dtmax)
     _check_controller(p, controller, free=True)
     free = controller is None
     if free and save_steps:
@@ -308,7 +346,7 @@ def simulate(
         )
     if not free:
         _check_V_start(controller, theta0, thetadot0)
-    ts = _save_times(t1, ts, dt_save)
+    ts, k = _save_times(t1, ts, dt_save)
     loop = NominalLoop(p, controller, mechanics=True)
     subs = [diffrax.SubSaveAt(ts=ts, fn=loop.observe)]
     if save_steps:
@@ -321,6 +359,7 @@ def simulate(
         V_err, V_tol = jnp.zeros(()), jnp.asarray(jnp.inf)
     else:
         V_err, V_tol = _constraint_check(sol.ts[0], sol.ys[0]["V"], controller, ss, rtol, V_tol)
+    t, ys = _cut(sol.ts[0], sol.ys[0], k)
     if throw:
         what = "The free (uncontrolled) solve" if free else "The nominal closed-loop solve"
         _raise_on_failure(sol.result, V_err, V_tol, what)
@@ -328,7 +367,7 @@ def simulate(
     if save_steps:
         t_steps, steps = _saved_steps(sol, 1)
     return NominalResult(
-        t=sol.ts[0], **sol.ys[0], t_steps=t_steps,
+        t=t, **ys, t_steps=t_steps,
         norm_A_steps=None if steps is None else steps["norm_A"],
         V_steps=None if steps is None else steps["V"], stats=stats, result=sol.result,
         wall_time_s=wall, V_error=V_err, V_tol=V_tol,
@@ -402,18 +441,19 @@ def simulate_uncertain(
     theta_a0 = _state_vector("theta_a0", theta_a0, p.n, theta0)
     thetadot_a0 = _state_vector("thetadot_a0", thetadot_a0, p.n, thetadot0)
     solver = Rodas5P() if solver is None else solver
-    ss = stepsize_controller or diffrax.PIDController(rtol=rtol, atol=atol)
+    ss = stepsize_controller or _pid(rtol, atol)
     _check_controller(p, controller)
     _check_V_start(controller, theta0, thetadot0)
-    ts = _save_times(t1, ts, dt_save)
+    ts, k = _save_times(t1, ts, dt_save)
     loop = CoupledLoop(p, p_actual, controller, smc)
     y0 = (theta0, thetadot0, theta_a0, thetadot_a0)
     saveat = diffrax.SaveAt(ts=ts, fn=loop.observe)
     sol, stats, wall = _timed_solve(loop, y0, t1, saveat, solver, ss, dt0, max_steps, progress)
     V_err, V_tol = _constraint_check(sol.ts, sol.ys["V"], controller, ss, rtol, V_tol)
+    t, ys = _cut(sol.ts, sol.ys, k)
     if throw:
         _raise_on_failure(sol.result, V_err, V_tol, "The coupled nominal + actual solve")
     return UncertainResult(
-        t=sol.ts, **sol.ys, stats=stats, result=sol.result, wall_time_s=wall, V_error=V_err,
+        t=t, **ys, stats=stats, result=sol.result, wall_time_s=wall, V_error=V_err,
         V_tol=V_tol,
     )  # fmt: skip

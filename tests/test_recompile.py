@@ -1,0 +1,65 @@
+"""A new horizon, tolerance, step cap or first step does not compile a new solve (issue 25):
+`simulate` and `simulate_uncertain` take them traced, and the save grid is padded to a
+power-of-two length, so horizons whose grids share a length share one program."""
+
+import equinox as eqx
+import numpy as np
+from helpers import polygon_pendulum
+
+import pendax as px
+from pendax import _simulate
+
+
+def _counting(monkeypatch):
+    traces = []
+    inner = _simulate.solve_loop
+
+    def counted(*args, **kwargs):  # runs only while `_solve` is traced
+        traces.append(1)
+        return inner(*args, **kwargs)
+
+    monkeypatch.setattr(_simulate, "solve_loop", counted)
+    return traces
+
+
+def _own():
+    p = polygon_pendulum()
+    V = px.QuadraticLyapunov(3 * np.pi / 4, a1=2.0, a2=1.0, a12=0.8, n=p.n)
+    return p, px.LyapunovController(V), px.static_equilibrium(p)
+
+
+def test_a_new_horizon_or_tolerance_reuses_the_compiled_solve(monkeypatch):
+    p, ctrl, theta0 = _own()
+    traces = _counting(monkeypatch)
+    first = px.simulate(p, ctrl, theta0, t1=3.0)
+    n_first = len(traces)  # 1, or 0 where another test compiled this program already
+    assert n_first <= 1
+    runs = [
+        px.simulate(p, ctrl, theta0, t1=3.7),  # 301 and 371 points: both padded to 512
+        px.simulate(p, ctrl, theta0, t1=3.0, rtol=1e-9, atol=1e-11),
+        px.simulate(p, ctrl, theta0, t1=4.5, dtmax=0.05, dt0=1e-6),
+    ]
+    assert len(traces) == n_first, "a new t1 / rtol / atol / dtmax / dt0 recompiled the solve"
+    # and each run is the run of its own settings
+    assert first.t.shape == (301,) and runs[0].t.shape == (371,) and runs[2].t.shape == (451,)
+    assert float(runs[0].t[-1]) == 3.7 and float(runs[2].t[-1]) == 4.5
+    assert runs[1].stats["steps"] > first.stats["steps"]  # tighter tolerances, more steps
+    for r in (first, *runs):
+        assert bool(r.success)
+    # the padding does not leak into the results: the same run on an unpadded-size grid
+    # (512 points exactly) agrees where the two grids share times
+    same = px.simulate(p, ctrl, theta0, t1=3.0, ts=np.linspace(0.0, 3.0, 512))
+    np.testing.assert_allclose(same.theta[-1], first.theta[-1], rtol=0, atol=1e-12)
+    assert int(same.stats["steps"]) == int(first.stats["steps"])
+
+
+def test_the_coupled_solve_takes_a_new_horizon_and_tolerance_without_compiling(monkeypatch):
+    p, ctrl, theta0 = _own()
+    p_actual = eqx.tree_at(lambda q: (q.m, q.J), p, (p.m * 1.02, p.J * 1.02))
+    smc = px.SlidingModeController()
+    traces = _counting(monkeypatch)
+    a = px.simulate_uncertain(p, p_actual, ctrl, smc, theta0, t1=0.3)
+    n_first = len(traces)
+    b = px.simulate_uncertain(p, p_actual, ctrl, smc, theta0, t1=0.25, rtol=1e-8, atol=1e-11)
+    assert len(traces) == n_first
+    assert a.t.shape == (31,) and b.t.shape == (26,) and bool(a.success) and bool(b.success)
