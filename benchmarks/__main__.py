@@ -22,6 +22,7 @@ MODULES = {
     "scaling": "bench_scaling",
     "platform": "bench_platform",
     "solvers": "bench_solvers",
+    "compile": "bench_compile",
 }
 
 

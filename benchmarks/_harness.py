@@ -296,6 +296,7 @@ def _cell(s: str) -> str:
 
 ORDER = (
     "platform", "nominal", "uncertain", "sweep", "kernel", "scaling", "solvers", "tuning", "singular",
+    "compile",
 )  # fmt: skip
 TITLES = {
     "platform": "Platform: is this jaxlib one of the slow releases? (elementwise kernels vs cho_solve)",
@@ -307,6 +308,7 @@ TITLES = {
     "tuning": "Gradients through the stiff solves (tuning)",
     "scaling": "Scaling in the number of bodies n",
     "solvers": "Solver work-precision at equal error (rtol 1e-3 … 1e-10)",
+    "compile": "Compilation: first and second runs, new settings without recompiling",
 }
 
 
