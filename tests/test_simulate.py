@@ -167,6 +167,18 @@ def test_default_settings_case_i(default_run):
     assert err < 1e-3, err
 
 
+def test_the_readme_first_example():
+    """The README's first example as written: `paper_case("i")` (the default controller, the
+    sliding guard) over 25 s with every default of `simulate`."""
+    case = px.paper_case("i")
+    res = px.simulate(case.p, case.controller, case.theta0, t1=25.0)
+    assert bool(res.success)
+    # measured 2026-12-18: 284 steps, V error 1.3e-7, final |theta - pi| 1.4e-5 rad
+    assert 140 <= int(res.stats["steps"]) <= 350
+    assert float(res.V_error) <= 1e-6
+    assert 1e-6 < float(np.abs(np.asarray(res.theta[-1]) - case.theta_final).max()) < 1e-4
+
+
 # --------------------------------------------------------------------------------------------
 # The constraint residual A θ̈ - b along the trajectory, relative to α V
 # --------------------------------------------------------------------------------------------
