@@ -336,6 +336,8 @@ def test_cli_sweep_does_not_depend_on_the_device_count_in_the_paper_setting(tmp_
     s1, s2 = (json.loads((tmp_path / d / "summary.json").read_text()) for d in ("one", "two"))
     assert s2["devices"] == 2 and s1["devices"] == 1 and s1["lanes"] == s2["lanes"] == 64
     assert a.dtype == b.dtype and "steps" in a.dtype.names and len(a) == 80
+    # the README's sweep example: every sample succeeds within the Eq. (45) bounds
+    assert a["success"].all() and a["within_bounds"].all()
     for k in a.dtype.names:
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
     # 8 samples in chunks of 8 (the same program, other calls): their bits in the 80-sample run
