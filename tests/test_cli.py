@@ -85,6 +85,7 @@ def test_uncertain_files_and_summary(outdir):
     np.testing.assert_allclose(z["e"], z["theta_a"] - z["theta"], rtol=0, atol=4 * 2.0**-52 * 8)
     assert s["within_bounds"] and max(s["max_abs_e"]) <= s["bound_e"]
     assert s["beta_required"] < s["beta"]
+    assert 84.0 / 3 < s["beta_required"] < 84.0 * 3  # measured 84 (case i), beta = 1e5
 
 
 @pytest.mark.parametrize(

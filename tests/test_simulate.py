@@ -275,7 +275,7 @@ def test_solver_independence_rodas4(default_run, rodas4_run):
     # after the A = 0 crossing, the others at 0.04–0.18 s)
     pk5 = np.abs(np.asarray(r5.Q_c)).max(axis=0)
     pk4 = np.abs(np.asarray(r4.Q_c)).max(axis=0)
-    np.testing.assert_allclose(pk4, pk5, rtol=1e-2)
+    np.testing.assert_allclose(pk4, pk5, rtol=5e-4)  # 10x the measured 5e-5
 
 
 # --------------------------------------------------------------------------------------------

@@ -106,8 +106,10 @@ def test_beta_certificate_paper(paper_runs, systems, case):
     res = paper_runs[case]
     br = np.asarray(res.beta_required)
     assert np.all(np.isfinite(br))
-    assert br.max() < 1e3, br.max()  # β = 1e5 is ~1000× more than Eq. (53) asks
-    assert br.max() > 10.0
+    # measured (case i, ii, iii): about 84, 100, 280, so β = 1e5 is 350-1200x what Eq. (53)
+    # asks; the bounds sit within 3x of those
+    measured = {"i": 84.0, "ii": 100.0, "iii": 280.0}[case]
+    assert measured / 3 < br.max() < measured * 3, br.max()
     # the per-instant function agrees with the stored series
     p, pa, _ = systems
     j = int(np.argmax(br))
