@@ -10,6 +10,7 @@ timeout, so a hang fails the test instead of stalling the suite.
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import diffrax
 import jax
@@ -18,6 +19,11 @@ import numpy as np
 import pytest
 
 import pendax as px
+
+ROOT = Path(__file__).resolve().parent.parent
+if str(ROOT) not in sys.path:  # `pytest` (not `python -m pytest`) does not add the root
+    sys.path.insert(0, str(ROOT))
+from benchmarks import bench_platform  # noqa: E402
 
 pytestmark = pytest.mark.slow  # paper-scale solves or subprocesses: not in `make test-fast`
 
@@ -97,3 +103,14 @@ def test_batched_paths_use_lapack():
         return solver.step(term, 0.0, 1e-3, y, None, None, False)[0]
 
     assert "getrf" in _lapack_calls(jax.vmap(step), *ys)
+
+
+def test_the_platform_check_passes_on_the_pinned_jaxlib():
+    """`python -m benchmarks --only platform` (quick), the check the docs tell users to run on
+    their jaxlib: on the pinned release both elementwise kernels beat a 10x10 cho_solve
+    (measured about 3.1x and 3.6x; jaxlib 0.12.1 gives 0.08x and 0.25x)."""
+    recs = bench_platform.run(quick=True)
+    ratios = {r["figure"]: r["ratio"] for r in recs if r["ratio"] is not None}
+    assert len(ratios) == 2, ratios
+    assert all(1.0 <= v <= 30.0 for v in ratios.values()), ratios
+    assert recs[-1]["value"] is True  # "fast elementwise kernels"
