@@ -184,6 +184,10 @@ class ControlDiagnostics(eqx.Module):
     slide: Float[Array, ""]
 
 
+DEFAULT_DELTA = 1e-15
+"""The A = 0 guard `LyapunovController.delta` takes unless told otherwise."""
+
+
 class LyapunovController(eqx.Module):
     r"""The nominal controller of Sect. 3: enforce $\dot V = -\alpha V$ at minimum cost $Q^{C\,T}NQ^C$.
 
@@ -210,7 +214,7 @@ class LyapunovController(eqx.Module):
     V: AbstractLyapunov
     N: Float[Array, "n n"] | Callable | None = None
     delta: Float[Array, ""] = eqx.field(
-        default=1e-15, converter=lambda x: jnp.asarray(x, jnp.float64)
+        default=DEFAULT_DELTA, converter=lambda x: jnp.asarray(x, jnp.float64)
     )
     guard: str = eqx.field(default="slide", static=True)
     method: str = eqx.field(default="auto", static=True)

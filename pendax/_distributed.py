@@ -28,8 +28,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.experimental import multihost_utils
 
-__all__ = ["LANES", "device_map", "process_chunks", "gather_chunks", "chunk_indices",
-           "sweep_plan"]  # fmt: skip
+__all__ = ["LANES", "device_map", "process_chunks", "gather_chunks", "chunk_fill",
+           "chunk_indices", "sweep_plan"]  # fmt: skip
 
 LANES = 64
 """The width of the one compiled per-device program (items per `vmap`)."""
@@ -117,6 +117,11 @@ def device_map(fn: Callable, devices: tuple) -> Callable:
 def process_chunks(n_chunks: int) -> list[int]:
     """The chunks this process runs: every `process_count`-th, starting at its index."""
     return list(range(jax.process_index(), n_chunks, jax.process_count()))
+
+
+def chunk_fill(c: int, chunk: int, samples: int) -> int:
+    """How many real samples chunk `c` of size `chunk` holds (the last one may hold fewer)."""
+    return min(chunk, samples - c * chunk)
 
 
 def chunk_indices(c: int, chunk: int, samples: int) -> np.ndarray:

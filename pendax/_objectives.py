@@ -54,11 +54,11 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from ._closed_loop import CoupledLoop, NominalLoop, solve_loop
-from ._control import LyapunovController
+from ._control import DEFAULT_DELTA, LyapunovController
 from ._equilibrium import static_equilibrium
 from ._gains import GAIN_NAMES, GainMap, controllers
 from ._lyapunov import QuadraticLyapunov
-from ._paper import PAPER_CASES, paper_case
+from ._paper import PAPER_ATOL_UNCERTAIN, PAPER_CASES, PAPER_RTOL, paper_case
 from ._pendulum import Pendulum
 from ._simulate import _check_controller, _state_vector
 from ._uncertainty import UncertaintyModel, sample_actual_pendulums
@@ -89,9 +89,6 @@ falls by a factor ~5 within ~1e-4 s (the sliding guard's hand-over, `pendax._con
 steps resolve that drop well enough for the objective before they do for its gradient. Effort's
 ∂/∂a1 against central differences, T = 3 s: case (i) 4.5e-3 at rtol 1e-7, 2e-5 at 1e-9; case
 (ii) 2.0e-4 at 1e-9, 2e-5 at 1e-10, 4e-6 at 1e-11 (406, 648 and 1,033 steps)."""
-
-UNCERTAIN_RTOL, UNCERTAIN_ATOL = 1e-7, 1e-10
-"""The uncertain tuning problem's default tolerances: the paper's, Sect. 4.2 (`PaperCase`)."""
 
 
 class TuningProblem(eqx.Module):
@@ -253,8 +250,7 @@ def make_problem(
     else:
         p_actual = None
     if delta is None:  # the controller's guard; with none, the default one's (as the paper's)
-        default = controller is None
-        delta = (LyapunovController(QuadraticLyapunov(theta_f)) if default else controller).delta
+        delta = DEFAULT_DELTA if controller is None else controller.delta
     return TuningProblem(
         p=p,
         p_actual=p_actual,
@@ -265,8 +261,10 @@ def make_problem(
         t1=float(t1),
         uncertain=bool(uncertain),
         batched=batched,
-        rtol=float(rtol if rtol is not None else (UNCERTAIN_RTOL if uncertain else TUNE_RTOL)),
-        atol=float(atol if atol is not None else (UNCERTAIN_ATOL if uncertain else TUNE_ATOL)),
+        rtol=float(rtol if rtol is not None else (PAPER_RTOL if uncertain else TUNE_RTOL)),
+        atol=float(
+            atol if atol is not None else (PAPER_ATOL_UNCERTAIN if uncertain else TUNE_ATOL)
+        ),
         max_steps=int(max_steps),
         dt0=float(dt0 if dt0 is not None else (1e-6 if uncertain else 1e-4)),
         mode=mode,

@@ -12,6 +12,9 @@ from ._equilibrium import static_equilibrium
 from ._lyapunov import QuadraticLyapunov
 from ._pendulum import PAPER_ACTUAL_DENSITIES, Pendulum, paper_pendulum
 
+PAPER_RTOL, PAPER_ATOL, PAPER_ATOL_UNCERTAIN = 1e-7, 1e-9, 1e-10
+"""The paper's tolerances (Sect. 3.2; the uncertain system's atol, Sect. 4.2)."""
+
 __all__ = ["PAPER_CASES", "PaperCase", "paper_case"]
 
 PAPER_CASES = {"i": np.pi, "ii": 5 * np.pi / 4, "iii": 3 * np.pi}
@@ -32,9 +35,9 @@ class PaperCase(eqx.Module):
     smc: SlidingModeController
     theta0: Float[Array, " n"]
     t1: float = eqx.field(static=True, default=25.0)
-    rtol: float = eqx.field(static=True, default=1e-7)
-    atol: float = eqx.field(static=True, default=1e-9)
-    atol_uncertain: float = eqx.field(static=True, default=1e-10)
+    rtol: float = eqx.field(static=True, default=PAPER_RTOL)
+    atol: float = eqx.field(static=True, default=PAPER_ATOL)
+    atol_uncertain: float = eqx.field(static=True, default=PAPER_ATOL_UNCERTAIN)
 
 
 def paper_case(

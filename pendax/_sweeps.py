@@ -41,6 +41,7 @@ from ._closed_loop import TRACKING_STATS, NominalLoop, TrackingErrorLoop, solve_
 from ._control import LyapunovController, SlidingModeController
 from ._distributed import (
     LANES,
+    chunk_fill,
     chunk_indices,
     device_map,
     gather_chunks,
@@ -503,7 +504,7 @@ def _sweep(
         out.update({f"param_{k}": v for k, v in values.items()})
         return jax.tree_util.tree_map(np.asarray, out)
 
-    sizes = [min(chunk, samples - c * chunk) for c in mine]  # this process's samples a chunk
+    sizes = [chunk_fill(c, chunk, samples) for c in mine]  # this process's samples a chunk
     total = sum(sizes)
     bar = None
     if progress:
@@ -530,7 +531,7 @@ def _sweep(
 def _chunk(c: int, chunk: int, samples: int, out: dict, smc) -> SweepChunk:
     """The `SweepChunk` of chunk `c` from its raw results `out` (`chunk` samples, the
     padding dropped)."""
-    size = min(chunk, samples - c * chunk)
+    size = chunk_fill(c, chunk, samples)
     params = {k[len("param_") :]: v[:size] for k, v in out.items() if k.startswith("param_")}
     stats = {k: v[:size] for k, v in out.items() if not k.startswith("param_")}
     stats["success"] = stats["success"].astype(bool)
