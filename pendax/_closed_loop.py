@@ -12,12 +12,14 @@ parameter values do not recompile), callable as a diffrax vector field `f(t, y, 
   and $Q^u$ (Eq. 44) to the actual one. The state is the *actual* one, not the error: the error
   formulation loses the tracking error ($\approx 10^{-10}$) to cancellation in a coupled solve;
 - `TrackingErrorLoop`: the tracking error $(e_a, \dot e_a)$ of one actual system against a
-  nominal run solved beforehand with dense output (Eqs. 46–47, 60) — the sweeps' form, which
-  keeps the error's ~1e-10 digits because the nominal is fixed.
+  nominal run solved beforehand with dense output (Eqs. 46–47, 60) — the form of the sweeps
+  and of the uncertain tuner, which keeps the error's ~1e-10 digits because the nominal is
+  fixed.
 
-With `integrals=True` the nominal and coupled loops carry the running integrals of the tuning
-objectives as extra states, $y = (y_{loop}, I)$: $\dot I = (\|Q^C\|^2, tV)$, and for the
-coupled loop also $(\|e_a\|^2, \|Q^u\|^2)$ — exact to the solver's tolerance, not quadratures.
+With `integrals=True` the loops carry the running integrals of the tuning objectives as extra
+states, $y = (y_{loop}, I)$: $\dot I = (\|Q^C\|^2, tV)$ for the nominal loop, these and
+$(\|e_a\|^2, \|Q^u\|^2)$ for the coupled one, the last two for the tracking-error loop — exact
+to the solver's tolerance, not quadratures.
 
 Both stiff loops (the nominal one as it converges, the Jacobian growing like $1/|A|$; the
 coupled one from $t = 0$, $\beta/\varepsilon = 10^9$) are solved by `solve_loop`, the one
@@ -182,8 +184,9 @@ class TrackingErrorLoop(eqx.Module):
     r"""Tracking-error dynamics of one actual system against a fixed nominal run,
     $y = (e_a, \dot e_a)$:
     $\ddot e_a = M_a^{-1}(Q_a + Q^C + Q^u) - M^{-1}(Q + Q^C)$ at $\theta_a = \theta(t) + e_a$,
-    with the nominal state $\theta(t)$ from `nominal` (a `diffrax.Solution` of `NominalLoop`
-    with dense output).
+    with the nominal state $\theta(t)$ from `nominal` (a `diffrax.Solution` of `NominalLoop`,
+    with or without its integrals, saved with dense output). With `integrals` (static) the state
+    is $(y, I)$, $\dot I = (\|e_a\|^2, \|Q^u\|^2)$ (the tuner's `track` and `Qu`).
     """
 
     nominal: diffrax.Solution
@@ -191,19 +194,30 @@ class TrackingErrorLoop(eqx.Module):
     p_actual: Pendulum
     controller: LyapunovController
     smc: SlidingModeController
+    integrals: bool = eqx.field(static=True, default=False)
+
+    def _nominal_state(self, t):
+        y = self.nominal.evaluate(t)
+        return y[0] if isinstance(y[0], tuple) else y  # ((theta, thetadot), I) with integrals
+
+    def _state(self, y):
+        return y[0] if self.integrals else y
 
     def __call__(self, t, y, args):
-        theta, thetadot = self.nominal.evaluate(t)
-        e, edot = y
+        theta, thetadot = self._nominal_state(t)
+        e, edot = self._state(y)
         d = self.controller.diagnostics(self.p, theta, thetadot)
-        tau = d.Q_c + self.smc(e, edot)
-        return edot, forward_dynamics(self.p_actual, theta + e, thetadot + edot, tau) - d.thetadd
+        q_u = self.smc(e, edot)
+        eddot = forward_dynamics(self.p_actual, theta + e, thetadot + edot, d.Q_c + q_u) - d.thetadd
+        if not self.integrals:
+            return edot, eddot
+        return (edot, eddot), jnp.stack([e @ e, q_u @ q_u])
 
     def observe(self, t, y, args) -> Float[Array, " 5"]:
         """The `TRACKING_STATS` at `(t, y)`: max |e_a|, max |ė_a|, ‖s‖, max |Q^u| and the
         right side of Eq. (53)."""
-        theta, thetadot = self.nominal.evaluate(t)
-        e, edot = y
+        theta, thetadot = self._nominal_state(t)
+        e, edot = self._state(y)
         q_c = self.controller(self.p, theta, thetadot)
         q_u = self.smc(e, edot)
         beta = beta_required(
@@ -213,6 +227,11 @@ class TrackingErrorLoop(eqx.Module):
             jnp.max(jnp.abs(e)), jnp.max(jnp.abs(edot)),
             jnp.linalg.norm(self.smc.sliding_variable(e, edot)), jnp.max(jnp.abs(q_u)), beta,
         ])  # fmt: skip
+
+    def observe_errors(self, t, y, args) -> dict[str, Array]:
+        """`e` ($e_a$), `edot` and `Q_u` (Eq. 44) at `(t, y)`."""
+        e, edot = self._state(y)
+        return dict(e=e, edot=edot, Q_u=self.smc(e, edot))
 
 
 def solve_loop(

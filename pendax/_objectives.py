@@ -22,7 +22,9 @@ divided by its value at the initial gains, `normalize=True`):
   (`kappa_singular`, default 50). The mean inside the log makes it also count *how long* the
   run stays near $A = 0$, which gives a useful gradient even while the run slides along it;
 - uncertain system only (`uncertain=True`): `"track"` $\int_0^T\|e_a\|^2dt$ and
-  `"Qu"` $\int_0^T\|Q^u\|^2dt$ (Eqs. 39, 44);
+  `"Qu"` $\int_0^T\|Q^u\|^2dt$ (Eqs. 39, 44), from the tracking error of the actual
+  pendulum against the nominal run (`TrackingErrorLoop`; the nominal terms come from the
+  nominal solve alone);
 - any user function `extra(traj, gains) -> scalar` of the `Trajectory` and the gains dict
   (added to the weighted sum; it must be JAX-traceable).
 
@@ -53,12 +55,12 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from ._closed_loop import CoupledLoop, NominalLoop, solve_loop
+from ._closed_loop import NominalLoop, TrackingErrorLoop, solve_loop
 from ._control import DEFAULT_DELTA, LyapunovController
 from ._equilibrium import static_equilibrium
 from ._gains import GAIN_NAMES, GainMap, controllers
 from ._lyapunov import QuadraticLyapunov
-from ._paper import PAPER_ATOL_UNCERTAIN, PAPER_CASES, PAPER_RTOL, paper_case
+from ._paper import PAPER_CASES, paper_case
 from ._pendulum import Pendulum
 from ._simulate import _check_controller, _state_vector
 from ._uncertainty import UncertaintyModel, sample_actual_pendulums
@@ -90,12 +92,18 @@ steps resolve that drop well enough for the objective before they do for its gra
 ∂/∂a1 against central differences, T = 3 s: case (i) 4.5e-3 at rtol 1e-7, 2e-5 at 1e-9; case
 (ii) 2.0e-4 at 1e-9, 2e-5 at 1e-10, 4e-6 at 1e-11 (406, 648 and 1,033 steps)."""
 
+TUNE_ERROR_RTOL, TUNE_ERROR_ATOL = 1e-9, 1e-20
+"""An uncertain tuning problem's default tolerances for the tracking error (`TrackingErrorLoop`).
+Under the paper's add-on the error is ~1e-10 rad, so the absolute tolerance sits far below it
+and the error is resolved relatively: `track` = ∫|e|² is then a smooth function of the gains."""
+
 
 class TuningProblem(eqx.Module):
     """What is solved for each gain value: the nominal pendulum `p`, the actual one(s)
     `p_actual` (uncertain only; a batch of pendulums with a leading axis for robust tuning,
     see `sample_actual_pendulums`), the start `theta0` at rest, the target `theta_f`, the
-    horizon `t1`, the save grid `ts`, the A = 0 guard `delta`, tolerances, `max_steps`,
+    horizon `t1`, the save grid `ts`, the A = 0 guard `delta`, the nominal solve's `rtol`,
+    `atol` and the tracking error's `error_rtol`, `error_atol` (uncertain), `max_steps`,
     the first step `dt0`, the gradient `mode` ("reverse" or "forward"), for reverse mode
     the number of step-loop `checkpoints` (None: diffrax's logarithmic default), and the
     `controller` template (None: `LyapunovController(V, delta=delta)`, the paper's; else a
@@ -114,6 +122,8 @@ class TuningProblem(eqx.Module):
     batched: bool = eqx.field(static=True)
     rtol: float = eqx.field(static=True)
     atol: float = eqx.field(static=True)
+    error_rtol: float = eqx.field(static=True)
+    error_atol: float = eqx.field(static=True)
     max_steps: int = eqx.field(static=True)
     dt0: float = eqx.field(static=True)
     mode: str = eqx.field(static=True)
@@ -140,6 +150,8 @@ def make_problem(
     n_save: int = 301,
     rtol: float | None = None,
     atol: float | None = None,
+    error_rtol: float | None = None,
+    error_atol: float | None = None,
     max_steps: int = 20_000,
     dt0: float | None = None,
     delta: float | None = None,
@@ -168,12 +180,16 @@ def make_problem(
       `samples` actual pendulums drawn around `p` with `PRNGKey(seed)`); default the paper's
       densities (7850 ± 150 kg/m³), which only the paper's pendulum may use.
 
-    `uncertain=True` solves the coupled nominal + actual system (Eqs. 46–47) with the paper's
-    actual densities (the paper's pendulum only), or `p_actual`, or (`samples > 0`) a batch of
-    `samples` draws (robust tuning: the objective is the batch mean). Defaults:
-    `TUNE_RTOL`/`TUNE_ATOL` (1e-10/1e-12) nominal, the paper's 1e-7/1e-10 uncertain. `checkpoints`
-    (reverse mode): `"auto"` (one per step up to 4,096 for a single system, diffrax's
-    logarithmic default for a batch), an integer, or None (diffrax's default). Bad input is a
+    `uncertain=True` adds the actual system (Eqs. 46–47): the paper's actual densities (the
+    paper's pendulum only), or `p_actual`, or (`samples > 0`) a batch of `samples` draws (robust
+    tuning: the objective is the batch mean). The nominal loop is solved once, with dense
+    output, then each actual pendulum's tracking error against it (`TrackingErrorLoop`, the
+    sweeps' form): the nominal terms are those of the nominal problem and the error keeps its
+    ~1e-10 digits. Tolerances: `rtol`/`atol` of the nominal solve (default `TUNE_RTOL`/
+    `TUNE_ATOL`, 1e-10/1e-12), `error_rtol`/`error_atol` of the tracking error (default
+    `TUNE_ERROR_RTOL`/`TUNE_ERROR_ATOL`, 1e-9/1e-20). `checkpoints` (reverse mode): `"auto"`
+    (one per step up to 4,096 for a single system, diffrax's logarithmic default for a batch),
+    an integer, or None (diffrax's default). Bad input is a
     `ValueError` naming the argument, before any compute.
     """
     if mode not in ("reverse", "forward"):
@@ -261,12 +277,12 @@ def make_problem(
         t1=float(t1),
         uncertain=bool(uncertain),
         batched=batched,
-        rtol=float(rtol if rtol is not None else (PAPER_RTOL if uncertain else TUNE_RTOL)),
-        atol=float(
-            atol if atol is not None else (PAPER_ATOL_UNCERTAIN if uncertain else TUNE_ATOL)
-        ),
+        rtol=float(TUNE_RTOL if rtol is None else rtol),
+        atol=float(TUNE_ATOL if atol is None else atol),
+        error_rtol=float(TUNE_ERROR_RTOL if error_rtol is None else error_rtol),
+        error_atol=float(TUNE_ERROR_ATOL if error_atol is None else error_atol),
         max_steps=int(max_steps),
-        dt0=float(dt0 if dt0 is not None else (1e-6 if uncertain else 1e-4)),
+        dt0=float(1e-4 if dt0 is None else dt0),
         mode=mode,
         kappa_peak=float(kappa_peak),
         kappa_singular=float(kappa_singular),
@@ -305,8 +321,9 @@ def _checkpoints(checkpoints, batched: bool, max_steps: int) -> int | None:
 class Trajectory(eqx.Module):
     """A differentiable run: `ts`; nominal `theta`, `thetadot` `(T, n)`, `Q_c`, `V`, `r`
     ($|A|^2/(2a_2V)$); uncertain runs also `e` ($\\theta_a - \\theta$), `edot`, `Q_u`; `integrals`
-    (dict: `effort`, `settle`[, `track`, `Qu`] over [0, T]); `theta_T` (θ at T); `num_steps`;
-    `ok` (the solve succeeded)."""
+    (dict: `effort`, `settle`[, `track`, `Qu`] over [0, T]); `theta_T` (θ at T); `num_steps`
+    (solver steps: the nominal's, plus the tracking error's when uncertain); `ok` (every solve
+    succeeded)."""
 
     ts: Array
     theta: Array
@@ -329,45 +346,79 @@ def _adjoint(problem: TuningProblem):
     return diffrax.RecursiveCheckpointAdjoint(checkpoints=problem.checkpoints)
 
 
-def _solve_one(gains, problem: TuningProblem, p_actual) -> Trajectory:
+def _controllers(gains, problem: TuningProblem):
     ctrl, smc = controllers(gains, problem.theta_f, problem.delta)
     if problem.controller is not None:  # the user's N, guard, method, band; the tuned V
         ctrl = eqx.tree_at(lambda c: (c.V, c.delta), problem.controller, (ctrl.V, ctrl.delta))
+    return ctrl, smc
+
+
+def _nominal_run(gains, problem: TuningProblem, ctrl) -> tuple[Trajectory, diffrax.Solution]:
+    """The nominal closed loop with its integrals, and (uncertain) its dense output."""
     z = jnp.zeros(problem.p.n)
-    if problem.uncertain:
-        loop = CoupledLoop(problem.p, p_actual, ctrl, smc, integrals=True, certificate=False)
-        y0 = ((problem.theta0, z, problem.theta0, z), jnp.zeros(4))
-    else:
-        loop = NominalLoop(problem.p, ctrl, integrals=True)
-        y0 = ((problem.theta0, z), jnp.zeros(2))
+    loop = NominalLoop(problem.p, ctrl, integrals=True)
     saveat = diffrax.SaveAt(
-        subs=[diffrax.SubSaveAt(ts=problem.ts, fn=loop.observe), diffrax.SubSaveAt(t1=True)]
+        subs=[diffrax.SubSaveAt(ts=problem.ts, fn=loop.observe), diffrax.SubSaveAt(t1=True)],
+        dense=problem.uncertain,
     )
     sol = solve_loop(
-        loop, y0, problem.t1, saveat=saveat, rtol=problem.rtol, atol=problem.atol,
-        dt0=problem.dt0, max_steps=problem.max_steps, adjoint=_adjoint(problem),
+        loop, ((problem.theta0, z), jnp.zeros(2)), problem.t1, saveat=saveat, rtol=problem.rtol,
+        atol=problem.atol, dt0=problem.dt0, max_steps=problem.max_steps,
+        adjoint=_adjoint(problem),
     )  # fmt: skip
     obs, (state_T, I) = sol.ys[0], sol.ys[1]
-    I = I[-1]
     r = obs["norm_A"] ** 2 / (2 * gains["a2"] * obs["V"])
-    integrals = {"effort": I[0], "settle": I[1]}
-    e = edot = qu = None
-    if problem.uncertain:
-        e, edot, qu = obs["e"], obs["edot"], obs["Q_u"]
-        integrals.update(track=I[2], Qu=I[3])
-    ok = sol.result == diffrax.RESULTS.successful
-    return Trajectory(
-        problem.ts, obs["theta"], obs["thetadot"], obs["Q_c"], obs["V"], r, e, edot, qu,
-        integrals, state_T[0][-1], sol.stats["num_steps"], ok,
+    traj = Trajectory(
+        problem.ts, obs["theta"], obs["thetadot"], obs["Q_c"], obs["V"], r, None, None, None,
+        {"effort": I[-1][0], "settle": I[-1][1]}, state_T[0][-1], sol.stats["num_steps"],
+        sol.result == diffrax.RESULTS.successful,
     )  # fmt: skip
+    return traj, sol
+
+
+def _tracking_run(nominal: diffrax.Solution, problem: TuningProblem, ctrl, smc, p_actual):
+    """The tracking error of one actual pendulum against the nominal run (Eqs. 46-47, the
+    sweeps' form): `e`, `edot`, `Q_u` on the grid, the `track` and `Qu` integrals, steps, ok."""
+    loop = TrackingErrorLoop(nominal, problem.p, p_actual, ctrl, smc, integrals=True)
+    z = jnp.zeros(problem.p.n)
+    saveat = diffrax.SaveAt(
+        subs=[diffrax.SubSaveAt(ts=problem.ts, fn=loop.observe_errors), diffrax.SubSaveAt(t1=True)]
+    )
+    sol = solve_loop(
+        loop, ((z, z), jnp.zeros(2)), problem.t1, saveat=saveat, rtol=problem.error_rtol,
+        atol=problem.error_atol, dt0=1e-6, max_steps=problem.max_steps,
+        adjoint=_adjoint(problem),
+    )  # fmt: skip
+    I = sol.ys[1][1][-1]
+    ok = sol.result == diffrax.RESULTS.successful
+    return sol.ys[0], {"track": I[0], "Qu": I[1]}, sol.stats["num_steps"], ok
 
 
 def trajectory(gains: Mapping[str, Array], problem: TuningProblem) -> Trajectory:
-    """The (differentiable) run for `gains` (dict over `GAIN_NAMES`). For a batched
-    `problem.p_actual` every leaf has a leading batch axis (vmap over the actual systems)."""
+    """The (differentiable) run for `gains` (dict over `GAIN_NAMES`). An uncertain problem
+    solves the nominal loop once (dense output) and the tracking error of each actual pendulum
+    against it (`TrackingErrorLoop`); for a batched `problem.p_actual` every leaf has a leading
+    batch axis (vmap over the actual systems; the nominal leaves repeated)."""
+    ctrl, smc = _controllers(gains, problem)
+    traj, nominal = _nominal_run(gains, problem, ctrl)
+    if not problem.uncertain:
+        return traj
+
+    def track(pa):
+        return _tracking_run(nominal, problem, ctrl, smc, pa)
+
     if problem.batched:
-        return jax.vmap(lambda pa: _solve_one(gains, problem, pa))(problem.p_actual)
-    return _solve_one(gains, problem, problem.p_actual)
+        obs, I, steps, ok = jax.vmap(track)(problem.p_actual)
+        traj = jax.tree.map(lambda x: jnp.broadcast_to(x, (ok.shape[0], *jnp.shape(x))), traj)
+    else:
+        obs, I, steps, ok = track(problem.p_actual)
+    return eqx.tree_at(
+        lambda t: (t.e, t.edot, t.Q_u, t.integrals, t.num_steps, t.ok),
+        traj,
+        (obs["e"], obs["edot"], obs["Q_u"], {**traj.integrals, **I}, traj.num_steps + steps,
+         traj.ok & ok),
+        is_leaf=lambda x: x is None,
+    )  # fmt: skip
 
 
 def _smooth_max(x, kappa):

@@ -107,12 +107,13 @@ def run_tuning_report(
 
     `objective`: a preset in `PRESETS` ("effort", "peak", "settle", "terminal", "singular",
     "robust") or "term=weight,..." over `OBJECTIVE_TERMS` (normalised by the initial values).
-    Uncertain objectives ("robust", "track", "Qu") tune `k` on the coupled system, over a batch
-    of `samples` random actual systems when `samples > 0`. The before/after comparison is run
-    with `pendax.simulate` / `simulate_uncertain` over `eval_t1` (default `t1`). `lr` defaults
-    to the preset's (0.05; 0.3 for "singular" and "robust"); `rtol`/`atol` (tuning solves,
-    default the paper's) and `**tune_kwargs` (e.g. `bounds`, `extra`, `ftol`) go to
-    `make_problem` / `tune`. Returns the summary dict.
+    Uncertain objectives ("robust", "track", "Qu") tune `k` on the tracking error of the actual
+    system against the nominal run (`make_problem(uncertain=True)`), over a batch of `samples`
+    random actual systems when `samples > 0`. The before/after comparison is run with
+    `pendax.simulate` / `simulate_uncertain` over `eval_t1` (default `t1`). `lr` defaults to
+    the preset's (0.05; 0.3 for "singular" and "robust"); `rtol`/`atol` (the nominal tuning
+    solve's, default `TUNE_RTOL`/`TUNE_ATOL`) and `**tune_kwargs` (e.g. `bounds`, `extra`,
+    `ftol`) go to `make_problem` / `tune`. Returns the summary dict.
     """
     weights, default_names, uncertain = parse_objective(objective)
     if lr is None:

@@ -13,6 +13,7 @@ import pendax as px
 
 pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("singular_layer")]
 
+PAPER_GAINS = dict(a1=1.0, a2=1.0, a12=0.5, k=10.0, eps=1e-4, beta=1e5)
 RTOLS = (1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 1e-8, 1e-9, 1e-10)
 
 
@@ -257,3 +258,58 @@ def test_gradients_agree_in_every_mode_and_with_differences(case):
         for name in names:
             assert float(g_eag[name]) == pytest.approx(float(g_rev[name]), rel=1e-4), name
             assert float(g_fwd[name]) == pytest.approx(float(g_rev[name]), rel=1e-4), name
+
+
+@pytest.fixture(scope="module")
+def uncertain_case_i():
+    """Case (i), n = 10, T = 3 s (through the hand-over), uncertain: the nominal run once with
+    dense output, the actual pendulum's tracking error against it (`make_problem`)."""
+    from pendax._gains import GainMap
+    from pendax._objectives import make_problem
+
+    return make_problem("i", 10, 3.0, uncertain=True), GainMap()
+
+
+def _uncertain_grads(uncertain_case_i, gains, term, names):
+    from pendax._objectives import make_objective, value_and_grad
+
+    prob, gm = uncertain_case_i
+    z = {k: jnp.asarray(v) for k, v in gm.to_z(gains).items()}
+    (val, aux), g = value_and_grad(prob, {term: 1.0}, gm)(z)
+    assert bool(aux["ok"])
+    J = make_objective(prob, {term: 1.0}, gm)
+    return float(val), {nm: (float(g[nm]), _fd(J, z, nm, 1e-4)) for nm in names}
+
+
+def test_uncertain_nominal_terms_have_the_nominal_gradients(uncertain_case_i):
+    """The nominal terms of an uncertain problem come from the nominal solve alone: effort's
+    gradient against central differences as in the nominal problem (measured 4e-6; the
+    coupled solve it replaces was 3.4e-3 off), and exactly independent of the add-on's k."""
+    _, res = _uncertain_grads(uncertain_case_i, PAPER_GAINS, "effort", ("a1", "a12", "k"))
+    for nm in ("a1", "a12"):
+        assert res[nm][0] == pytest.approx(res[nm][1], rel=1e-4), nm
+    assert res["k"] == (0.0, 0.0)
+
+
+def test_uncertain_terms_match_central_differences_with_a_moderate_add_on(uncertain_case_i):
+    """`track` and `Qu` w.r.t. a1, a12 and k, the add-on at eps = 1, beta = 10 (beta/eps = 10):
+    reverse mode against central differences within 1e-4 (measured <= 1e-6)."""
+    gains = {**PAPER_GAINS, "eps": 1.0, "beta": 10.0}
+    for term in ("track", "Qu"):
+        _, res = _uncertain_grads(uncertain_case_i, gains, term, ("a1", "a12", "k"))
+        for nm, (ad, fd) in res.items():
+            assert ad == pytest.approx(fd, rel=1e-4), (term, nm, ad, fd)
+
+
+def test_uncertain_terms_with_the_papers_add_on_are_within_the_stated_limit(uncertain_case_i):
+    """The paper's add-on (eps = 1e-4, beta = 1e5: beta/eps = 1e9, far stiffer than any step):
+    the gradient of `track` through the frozen steps of the stiff error solve keeps its sign
+    and is within 10 % of central differences w.r.t. the tuner's coordinates of a12 and k
+    (measured in the gains 2.9 % and 3.0 %, w.r.t. a1 4.3 %; it does not converge with the
+    tolerance: docs/tuning.md, 'The uncertain problem, and where its gradients stop being
+    right'). a1's coordinate also moves a12 (a12 = rho sqrt(a1 a2)), and there the two partials
+    nearly cancel: 45 % off, the same sign."""
+    _, res = _uncertain_grads(uncertain_case_i, PAPER_GAINS, "track", ("a1", "a12", "k"))
+    for nm, (ad, fd) in res.items():
+        assert np.sign(ad) == np.sign(fd), (nm, ad, fd)
+        assert abs(ad - fd) <= (0.6 if nm == "a1" else 0.1) * abs(fd), (nm, ad, fd)
