@@ -127,6 +127,35 @@ def _check_V_start(controller, theta0, thetadot0) -> None:
         )
 
 
+ANGLE_PER_STEP = 2.0
+"""A generous bound on how far one step turns the fastest body (rad), for `_check_reachable`:
+case (i) with θ̇0 = 100 rad/s takes 4,007 steps for an estimated 100 rad (0.025 rad a step)."""
+
+
+def _check_reachable(controller, thetadot0, t1, max_steps: int, *names: str) -> None:
+    """A start so fast that no run fits in `max_steps`: a `ValueError` naming the state, before
+    any compute. The estimate of the fastest body's travel, |θ̇0|(1 - e^{-αt1})/α (free:
+    |θ̇0|t1), lets its speed fall as e^{-αt}, faster than the e^{-αt/2} of √V; a step is
+    allowed `ANGLE_PER_STEP`. Skipped for a traced `t1` or α."""
+    speeds = [float(np.max(np.abs(np.asarray(v)))) for v in thetadot0]
+    w = max(speeds)
+    alpha = None if controller is None else getattr(controller.V, "alpha", None)
+    try:
+        T = float(t1)
+        a = 0.0 if controller is None else float(alpha)
+    except (TypeError, jax.errors.ConcretizationTypeError):
+        return
+    angle = w * T if a <= 0 else w * (-np.expm1(-a * T)) / a
+    if angle > ANGLE_PER_STEP * max_steps:
+        name = names[speeds.index(w)]
+        raise ValueError(
+            f"{name}: max |{name}| = {w:.3g} rad/s turns the pendulum through at least "
+            f"{angle:.3g} rad over t1 = {T:g} s, more than max_steps = {max_steps:,} steps can "
+            f"cover (at most {ANGLE_PER_STEP:g} rad a step); start slower, shorten t1 or raise "
+            "max_steps."
+        )
+
+
 def _state_vector(name: str, v, n: int, default=None) -> Array:
     """`v` as a float64 `(n,)` array (`default` when `v is None`), or a `ValueError` naming it."""
     v = default if v is None else jnp.asarray(v, dtype=jnp.float64)
@@ -346,6 +375,7 @@ def simulate(
         )
     if not free:
         _check_V_start(controller, theta0, thetadot0)
+    _check_reachable(controller, (thetadot0,), t1, max_steps, "thetadot0")
     ts, k = _save_times(t1, ts, dt_save)
     loop = NominalLoop(p, controller, mechanics=True)
     subs = [diffrax.SubSaveAt(ts=ts, fn=loop.observe)]
@@ -444,6 +474,9 @@ def simulate_uncertain(
     ss = stepsize_controller or _pid(rtol, atol)
     _check_controller(p, controller)
     _check_V_start(controller, theta0, thetadot0)
+    _check_reachable(
+        controller, (thetadot0, thetadot_a0), t1, max_steps, "thetadot0", "thetadot_a0"
+    )
     ts, k = _save_times(t1, ts, dt_save)
     loop = CoupledLoop(p, p_actual, controller, smc)
     y0 = (theta0, thetadot0, theta_a0, thetadot_a0)

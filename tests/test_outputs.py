@@ -3,6 +3,7 @@ refuses to mix runs, writes atomically and says what produced each summary."""
 
 import argparse
 import json
+import time
 
 import numpy as np
 import pytest
@@ -135,6 +136,28 @@ def test_api_validation_at_the_door():
         px.simulate(case.p, case.controller, case.theta0, np.array([np.inf, 0, 0]))
     with pytest.raises(ValueError, match="dt_save"):
         px.simulate(case.p, case.controller, case.theta0, dt_save=0.0)
+
+
+def test_a_start_too_fast_for_max_steps_is_refused_before_compute():
+    """The issue's case: thetadot0 = 1e8 rad/s used to run out of steps after ~4 s with a hint
+    about tolerances; now a ValueError naming the state comes first (estimated 1e8 rad of
+    travel against 2 rad a step). 1e2 rad/s is accepted (it integrates, in 4,007 steps)."""
+    case = px.paper_case("i", n=3)
+    fast = np.array([1e8, 0.0, 0.0])
+    t0 = time.perf_counter()
+    with pytest.raises(ValueError, match=r"thetadot0: max \|thetadot0\| = 1e\+08 rad/s"):
+        px.simulate(case.p, case.controller, case.theta0, fast, t1=25.0)
+    with pytest.raises(ValueError, match=r"thetadot_a0: .* raise max_steps"):
+        px.simulate_uncertain(case.p, case.p_actual, case.controller, case.smc, case.theta0,
+                              thetadot_a0=fast)  # fmt: skip
+    with pytest.raises(ValueError, match="thetadot0: .* over t1 = 10 s"):
+        px.simulate(case.p, None, case.theta0, fast / 1e3, t1=10.0, max_steps=1000)
+    assert time.perf_counter() - t0 < 5.0  # refused before any compile
+    # the bound sits far from runs that succeed: 100 rad/s needs 4,007 steps (case i, n = 10)
+    from pendax._simulate import ANGLE_PER_STEP, _check_reachable
+
+    _check_reachable(case.controller, (np.full(3, 100.0),), 25.0, 4007, "thetadot0")
+    assert 100.0 / 4007 < ANGLE_PER_STEP / 50
     with pytest.raises(ValueError, match="ts:"):
         px.simulate(case.p, case.controller, case.theta0, t1=1.0, ts=[0.0, 2.0])
     ten = px.paper_case("i", n=10)
