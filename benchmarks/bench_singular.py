@@ -1,8 +1,10 @@
 """The closed loop through A = 0, before and after the sliding guard: steps and V(t) fidelity of
 the three paper cases (n = 10, 25 s) at rtol 1e-3 ... 1e-10 (atol = rtol/100) with the default
 `guard="slide"` and with the earlier default, `guard="tikhonov"` (delta 1e-15), plus the exact
-guard and the Tikhonov delta table at the paper's tolerances. No baseline: these are accuracy
-and work figures, not speed-ups."""
+guard and the Tikhonov delta table at the paper's tolerances; and the coupled nominal + actual
+system of Sect. 4.2 (case i, `simulate_uncertain`, the paper's add-on) over the same walk with
+atol = rtol/1000 (the paper's ratio). No baseline: these are accuracy and work figures, not
+speed-ups."""
 
 from __future__ import annotations
 
@@ -33,6 +35,23 @@ def _run(px, name, guard, delta, rtol, atol, t1, max_steps):
     )  # fmt: skip
 
 
+def _run_coupled(px, guard, rtol, atol, t1, max_steps):
+    import jax.numpy as jnp
+
+    c = px.paper_case("i", guard=guard)
+    r = px.simulate_uncertain(c.p, c.p_actual, c.controller, c.smc, c.theta0, t1=t1,
+                              rtol=jnp.asarray(rtol), atol=jnp.asarray(atol),
+                              max_steps=max_steps, throw=False)  # fmt: skip
+    solved = bool(r.solved)
+    e, edot = np.abs(np.asarray(r.e)).max(), np.abs(np.asarray(r.edot)).max()
+    return dict(
+        solved=solved, success=bool(r.success), V_error=float(r.V_error) if solved else None,
+        steps=int(r.stats["steps"]), rejected=int(r.stats["steps_rejected"]),
+        max_abs_e=float(e), max_abs_edot=float(edot),
+        within_eq45=bool(solved and e <= float(c.smc.bound_e) and edot <= float(c.smc.bound_edot)),
+    )  # fmt: skip
+
+
 def run(quick: bool) -> list[dict]:
     import pendax as px
 
@@ -52,6 +71,18 @@ def run(quick: bool) -> list[dict]:
                              f"max |Aθ̈ − b|/(αV) {m['residual']:.1e}; peak |Q^C| {m['peak']:.1f} N m"),
                     case=name, guard=guard, rtol=rtol, atol=rtol / 100, delta=1e-15, **m,
                 ))  # fmt: skip
+    for guard in ("slide", "tikhonov"):
+        for rtol in rtols:
+            m = _run_coupled(px, guard, rtol, rtol / 1000, t1, 50_000)
+            recs.append(record(
+                NAME, f"coupled case (i), {guard}, rtol {rtol:g}/atol {rtol / 1000:g}: steps",
+                m["steps"], "steps", quick=quick,
+                details=(f"solved {m['solved']}; success {m['success']}; "
+                         f"max |V/(V0 e^-t) - 1| {m['V_error']}; {m['rejected']} rejected; "
+                         f"max |e_a| {m['max_abs_e']:.2e}, max |ė_a| {m['max_abs_edot']:.2e}; "
+                         f"within Eq. (45) {m['within_eq45']}"),
+                case="i", coupled=True, guard=guard, rtol=rtol, atol=rtol / 1000, **m,
+            ))  # fmt: skip
     configs = [(1e-12, 1e-7, 1e-9, "tikhonov"), (1e-15, 1e-7, 1e-9, "exact")] if quick else [
         (1e-12, 1e-7, 1e-9, "tikhonov"), (1e-14, 1e-7, 1e-9, "tikhonov"),
         (1e-16, 1e-7, 1e-9, "tikhonov"), (1e-18, 1e-8, 1e-12, "tikhonov"),
@@ -75,7 +106,11 @@ def run(quick: bool) -> list[dict]:
 
 def table(recs: list[dict]) -> str:
     """Markdown: steps and V error per case and tolerance, sliding guard against Tikhonov."""
-    walk = {(r["case"], r["guard"], r["rtol"]): r for r in recs if "steps" in r["figure"]}
+    walk = {
+        (r["case"], r["guard"], r["rtol"]): r
+        for r in recs
+        if "steps" in r["figure"] and not r.get("coupled")
+    }
     cases = sorted({k[0] for k in walk}, key=["i", "ii", "iii"].index)
     rtols = sorted({k[2] for k in walk}, reverse=True)
     head = "| rtol | " + " | ".join(f"({c}) slide | ({c}) tikhonov" for c in cases) + " |"
