@@ -8,6 +8,8 @@ The objective's gradient against central finite differences, its terms against w
 `ValueError`s that name the argument at fault; and the paper's cases as the shortcut for the
 same problem given part by part."""
 
+import dataclasses
+
 import jax
 import numpy as np
 import pytest
@@ -88,6 +90,29 @@ def test_gradient_matches_central_differences(at_start):
         # measured: a1 5e-9, a2 9e-7, a12 8.9e-6 relative (grads 452, -659, 92)
         assert abs(float(grad[nm]) - fd) <= 1e-4 * abs(fd), (nm, float(grad[nm]), fd)
         assert abs(fd) > 10.0
+
+
+def test_gradient_routes_agree_on_the_users_pendulum(problem, at_start):
+    """Reverse mode under `jit` (the tuner's), reverse mode traced without an outer `jit` and
+    forward mode agree through the hand-over at A = 0 (the issue: -1.04 under jit against
+    -0.862 eager for d terminal/d a12). Measured off `jit`: eager 1.8e-8 (a1, a2), 2.8e-7
+    (a12); forward 3.7e-8, 5.6e-7; the bound is 5e-6. Each route is its own compiled program
+    with its own adaptive steps, so 1e-8 for every gain is not to be had
+    (tests/test_singular_layer.py, cases ii/iii)."""
+    from pendax._objectives import _full_weights, _objective
+
+    z0, ((value, _), g_jit), _ = at_start
+    w, sc = _full_weights(problem, WEIGHTS, None)
+    (v_e, _), g_eager = jax.value_and_grad(
+        lambda z: _objective(z, problem, px.GainMap(), w, sc, None), has_aux=True
+    )(z0)
+    fwd = dataclasses.replace(problem, mode="forward")
+    (v_f, _), g_fwd = px.value_and_grad(fwd, WEIGHTS, names=("a1", "a2", "a12"))(z0)
+    assert float(v_e) == pytest.approx(float(value), rel=1e-10)
+    assert float(v_f) == pytest.approx(float(value), rel=1e-10)
+    for nm in ("a1", "a2", "a12"):
+        assert float(g_eager[nm]) == pytest.approx(float(g_jit[nm]), rel=5e-6), nm
+        assert float(g_fwd[nm]) == pytest.approx(float(g_jit[nm]), rel=5e-6), nm
 
 
 def test_objective_equals_what_simulate_gives(problem, pendulum, at_start):

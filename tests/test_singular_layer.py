@@ -187,16 +187,17 @@ def _fd(J, z, name, h):
     return (float(J(zp)[0]) - float(J(zm)[0])) / (2 * h)
 
 
-@pytest.mark.parametrize("t1", [3.0, 25.0])
-def test_gradients_through_the_hand_over_match_central_differences(t1):
+@pytest.mark.parametrize("case,t1", [("i", 3.0), ("i", 25.0), ("ii", 25.0), ("iii", 25.0)])
+def test_gradients_through_the_hand_over_match_central_differences(case, t1):
     """Reverse-mode `value_and_grad` of every nominal term w.r.t. a1 and a12 against central
-    differences (h = 1e-4 in z), n = 10, case (i), the paper's gains, the tuner's defaults
-    (rtol 1e-10); both horizons cross t* = 0.65 s. Measured at rtol 1e-9: effort 2e-5 (3 s), 1e-5 (25 s),
+    differences (h = 1e-4 in z), n = 10, the paper's gains, the tuner's defaults (rtol 1e-10);
+    every horizon crosses t* (0.65 s in case i; cases ii and iii at 3 s are
+    `test_gradients_agree_in_every_mode_and_with_differences`). Measured at rtol 1e-9: effort 2e-5 (3 s), 1e-5 (25 s),
     the others ≤ 5e-6; settle's ∂/∂a1 is ~4e-7 against |J| = 53 (FD noise), hence the abs."""
     from pendax._gains import GainMap
     from pendax._objectives import make_objective, make_problem, value_and_grad
 
-    prob = make_problem("i", 10, t1)
+    prob = make_problem(case, 10, t1)
     gm = GainMap()
     z = {k: jnp.asarray(v) for k, v in gm.to_z(dict(a1=1.0, a2=1.0, a12=0.5)).items()}
     for term in ("effort", "peak", "settle", "terminal", "singular"):
