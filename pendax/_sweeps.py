@@ -216,6 +216,8 @@ class SweepStats:
     devices: int = 0
     processes: int = 0
     lanes: int = 0
+    first_round_s: float = 0.0
+    first_round_samples: int = 0
     samples: int = 0
     succeeded: int = 0
     within_bounds: int = 0
@@ -233,7 +235,7 @@ class SweepStats:
         """The reductions of an in-memory result (its arrays taken as one chunk)."""
         r = result
         stats = cls(r.bound_e, r.bound_edot, r.beta, r.eps, r.wall_time_s, r.devices, r.processes,
-                    r.lanes)  # fmt: skip
+                    r.lanes, r.first_round_s, r.first_round_samples)  # fmt: skip
         stats.add(SweepChunk(0, r.params, r.stats))
         return stats
 
@@ -297,6 +299,12 @@ class SweepStats:
             "peak_abs_Qu_max": self.maxima.get("peak_abs_Qu"),
             "wall_time_s": wall,
             "samples_per_second": n / wall if wall > 0 else None,
+            "first_round_s": self.first_round_s,
+            "steady_samples_per_second": (
+                (n - self.first_round_samples) / (wall - self.first_round_s)
+                if n > self.first_round_samples and wall > self.first_round_s
+                else None
+            ),
             "devices": self.devices,
             "processes": self.processes,
             "lanes": self.lanes,
@@ -323,6 +331,8 @@ class SweepResult:
     devices: int
     processes: int
     lanes: int = 0
+    first_round_s: float = 0.0
+    first_round_samples: int = 0
 
     @property
     def samples(self) -> int:
@@ -456,20 +466,22 @@ def _run(p, controller, smc, theta0, samples, draw, sink=None, **kwargs):
                   beta=float(smc.beta), eps=float(smc.eps))  # fmt: skip
     if sink is None:
         parts = []
-        wall, nd, lanes = _sweep(p, controller, smc, theta0, samples, draw, parts.append,
-                                 **kwargs)  # fmt: skip
+        wall, nd, lanes, first = _sweep(p, controller, smc, theta0, samples, draw, parts.append,
+                                        **kwargs)  # fmt: skip
         cat = lambda name: {k: np.concatenate([getattr(c, name)[k] for c in parts])
                             for k in getattr(parts[0], name)}  # fmt: skip
         return SweepResult(cat("params"), cat("stats"), **bounds, wall_time_s=wall, devices=nd,
-                           processes=jax.process_count(), lanes=lanes)  # fmt: skip
+                           processes=jax.process_count(), lanes=lanes, first_round_s=first[0],
+                           first_round_samples=first[1])  # fmt: skip
     stats = SweepStats(**bounds, processes=jax.process_count())
 
     def both(chunk):
         stats.add(chunk)
         sink(chunk)
 
-    stats.wall_time_s, stats.devices, stats.lanes = _sweep(p, controller, smc, theta0, samples,
-                                                           draw, both, **kwargs)  # fmt: skip
+    wall, nd, lanes, first = _sweep(p, controller, smc, theta0, samples, draw, both, **kwargs)
+    stats.wall_time_s, stats.devices, stats.lanes = wall, nd, lanes
+    stats.first_round_s, stats.first_round_samples = first
     return stats
 
 
@@ -481,7 +493,8 @@ def _sweep(
 ) -> tuple[float, int, int]:  # fmt: skip
     """The engine of `sweep` and `sweep_pendulums`: `draw(indices) -> (values, actuals)` gives
     the samples of one chunk, `sink(SweepChunk)` takes its results; returns the wall time, the
-    device count and the lane count."""
+    device count, the lane count and (time, samples) at the end of the first round of chunks
+    (the nominal solve and the compilation are in that time)."""
     devices = list(jax.local_devices() if devices is None else devices)
     per, nd, n_chunks = sweep_plan(samples, chunk_size, len(devices))
     _check_tolerances(rtol, atol, t1)
@@ -523,9 +536,14 @@ def _sweep(
         got = gather_chunks({k: v[None] for k, v in out.items()}, pcount)  # (pcount, chunk)
         for q, c in enumerate(range(r * pcount, min((r + 1) * pcount, n_chunks))):
             sink(_chunk(c, chunk, samples, {k: v[q] for k, v in got.items()}, smc))
+        if r == 0:
+            first = (
+                time.perf_counter() - t_start,
+                sum(chunk_fill(c, chunk, samples) for c in range(min(pcount, n_chunks))),
+            )
     if bar is not None:
         bar.close()
-    return time.perf_counter() - t_start, nd, LANES
+    return time.perf_counter() - t_start, nd, LANES, first
 
 
 def _chunk(c: int, chunk: int, samples: int, out: dict, smc) -> SweepChunk:

@@ -120,8 +120,12 @@ def test_sweep_writes_the_report(tmp_path, capsys, monkeypatch):
     s = json.loads((out / "summary.json").read_text())
     for k in ("samples", "succeeded", "failed", "within_bounds_fraction", "max_abs_e_quantiles",
               "max_abs_edot_quantiles", "worst_sample", "beta_required_max", "wall_time_s",
-              "samples_per_second", "devices"):  # fmt: skip
+              "samples_per_second", "first_round_s", "steady_samples_per_second",
+              "devices"):  # fmt: skip
         assert k in s, k
+    # two rounds of chunks (3 + 2 samples): the first holds the nominal solve and the compile
+    assert 0 < s["first_round_s"] < s["wall_time_s"]
+    assert s["steady_samples_per_second"] > s["samples_per_second"]
     z = np.load(out / "samples.npy", mmap_mode="r")
     assert isinstance(z, np.memmap) and z.shape == (5,)
     assert s["samples"] == 5 and s["succeeded"] == int(z["success"].sum()) == 5

@@ -175,7 +175,8 @@ def test_one_failed_sample_and_the_callback_counts_samples(small):
 
 
 # what a summary holds apart from the timing and the quantiles (exact in memory, binned streamed)
-_NOT_COMPARED = ("wall_time_s", "samples_per_second", "quantiles", "max_abs_e_quantiles",
+_NOT_COMPARED = ("wall_time_s", "samples_per_second", "first_round_s",
+                 "steady_samples_per_second", "quantiles", "max_abs_e_quantiles",
                  "max_abs_edot_quantiles")  # fmt: skip
 
 
