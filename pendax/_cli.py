@@ -23,7 +23,7 @@ from ._cache import enable_compilation_cache
 from ._control import GUARDS
 from ._outputs import prepare_folder, run_metadata, stream_records, write_atomic, write_json
 from ._reproduce import run_nominal, run_uncertain
-from ._uncertainty import UncertaintySpec, parse_uncertainty
+from ._uncertainty import UncertaintySpec, check_distinct, parse_uncertainty
 
 SWEEP_UNITS = {
     "param_density": "kg/m^3", "param_m": "kg", "param_J": "kg m^2", "param_l": "m",
@@ -430,12 +430,11 @@ def _check_args(ap, args, argv) -> None:
                 ap.error(f"{name} given more than once")
             seen.add(name)
     if args.command == "sweep":
-        fields = {}
-        for sp in args.uncertainty or []:
-            if sp.field in fields:
-                ap.error(f"--uncertainty {sp.token}: {sp.field} given twice (also "
-                         f"{fields[sp.field]})")  # fmt: skip
-            fields[sp.field] = sp.token
+        try:
+            check_distinct(args.uncertainty or [])
+        except ValueError as err:
+            ap.error(f"--uncertainty {err}")
+        fields = {sp.field: sp.token for sp in args.uncertainty or []}
         if args.halfwidth is not None and "density" in fields:
             ap.error(f"--halfwidth and --uncertainty {fields['density']} both set the density; "
                      "give one")  # fmt: skip

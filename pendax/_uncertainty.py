@@ -332,6 +332,15 @@ def _number(token: str, text: str, what: str) -> float:
     return x
 
 
+def check_distinct(specs: Sequence[UncertaintySpec]) -> None:
+    """A `ValueError` naming the second spec of a field given twice (one spec a field)."""
+    seen = {}
+    for s in specs:
+        if s.field in seen:
+            raise ValueError(f"{s.token!r}: {s.field} is given twice (also {seen[s.field]!r}).")
+        seen[s.field] = s.token
+
+
 def parse_uncertainty(
     specs: Sequence[str | UncertaintySpec], p: Pendulum, reference_density: float = PAPER_DENSITY
 ) -> UncertaintyModel:
@@ -349,11 +358,7 @@ def parse_uncertainty(
     physical (l <= 0, density <= 0, damping < 0, ...), a field given twice.
     """
     parsed = [s if isinstance(s, UncertaintySpec) else UncertaintySpec.parse(s) for s in specs]
-    seen = {}
-    for s in parsed:
-        if s.field in seen:
-            raise ValueError(f"{s.token!r}: {s.field} is given twice (also {seen[s.field]!r}).")
-        seen[s.field] = s.token
+    check_distinct(parsed)
     dists = {s.field: s.distribution(p, reference_density) for s in parsed}
     return UncertaintyModel(dists, reference_density=float(reference_density))
 

@@ -206,7 +206,7 @@ def test_the_compilation_cache_serves_a_second_run_and_changes_nothing(tmp_path)
         (["--uncertainty", "l=uniform:0.6,0.5"], "needs LOW < HIGH"),
         (["--uncertainty", "density=uniform:-10,8000"], "density is positive (> 0), but LOW"),
         (["--uncertainty", "l=normal:0,0.01"], "l is positive (> 0), but the mean is 0"),
-        (["--uncertainty", "l=±5%", "--uncertainty", "l=±1%"], "l given twice"),
+        (["--uncertainty", "l=±5%", "--uncertainty", "l=±1%"], "l is given twice"),
         (["--halfwidth", "100", "--uncertainty", "density=±5%"],
          "--halfwidth and --uncertainty density=±5% both set the density; give one"),
         (["--n", "0"], "argument --n: must be a positive integer"),
