@@ -16,10 +16,10 @@ parameter values do not recompile), callable as a diffrax vector field `f(t, y, 
   and of the uncertain tuner, which keeps the error's ~1e-10 digits because the nominal is
   fixed.
 
-With `integrals=True` the loops carry the running integrals of the tuning objectives as extra
-states, $y = (y_{loop}, I)$: $\dot I = (\|Q^C\|^2, tV)$ for the nominal loop, these and
-$(\|e_a\|^2, \|Q^u\|^2)$ for the coupled one, the last two for the tracking-error loop — exact
-to the solver's tolerance, not quadratures.
+With `integrals=True` the nominal and tracking-error loops carry the running integrals of the
+tuning objectives as extra states, $y = (y_{loop}, I)$: $\dot I = (\|Q^C\|^2, tV)$ for the
+nominal loop, $(\|e_a\|^2, \|Q^u\|^2)$ for the tracking error — exact to the solver's
+tolerance, not quadratures.
 
 Both stiff loops (the nominal one as it converges, the Jacobian growing like $1/|A|$; the
 coupled one from $t = 0$, $\beta/\varepsilon = 10^9$) are solved by `solve_loop`, the one
@@ -127,41 +127,34 @@ class CoupledLoop(eqx.Module):
 
     **Fields:** `p`, `p_actual` (nominal and actual `Pendulum`), `controller` (nominal
     `LyapunovController`: $Q^C$ from the nominal state, applied to both), `smc` (the add-on
-    $Q^u = -\beta s/\varepsilon$ on the actual system, or None), `integrals` (static; module
-    docstring), `certificate` (static; `observe` also evaluates the right side of Eq. 53).
+    $Q^u = -\beta s/\varepsilon$ on the actual system, or None), `certificate` (static;
+    `observe` also evaluates the right side of Eq. 53).
     """
 
     p: Pendulum
     p_actual: Pendulum
     controller: LyapunovController
     smc: SlidingModeController | None
-    integrals: bool = eqx.field(static=True, default=False)
     certificate: bool = eqx.field(static=True, default=True)
 
-    def _state(self, y):
-        return y[0] if self.integrals else y
-
     def _forces(self, y):
-        theta, thetadot, theta_a, thetadot_a = self._state(y)
+        theta, thetadot, theta_a, thetadot_a = y
         d = self.controller.diagnostics(self.p, theta, thetadot)
         e, edot = theta_a - theta, thetadot_a - thetadot
         q_u = jnp.zeros_like(e) if self.smc is None else self.smc(e, edot)
         return d, e, edot, q_u
 
     def __call__(self, t, y, args):
-        theta, thetadot, theta_a, thetadot_a = self._state(y)
+        theta, thetadot, theta_a, thetadot_a = y
         d, e, edot, q_u = self._forces(y)
         thetadd_a = forward_dynamics(self.p_actual, theta_a, thetadot_a, d.Q_c + q_u)
-        rates = (thetadot, d.thetadd, thetadot_a, thetadd_a)
-        if not self.integrals:
-            return rates
-        return rates, jnp.stack([d.Q_c @ d.Q_c, t * d.V, e @ e, q_u @ q_u])
+        return thetadot, d.thetadd, thetadot_a, thetadd_a
 
     def observe(self, t, y, args) -> dict[str, Array]:
         """Nominal `theta`, `thetadot`, actual `theta_a`, `thetadot_a`, errors `e`, `edot`
         (Eq. 39), `s` (Eq. 40), `Q_c`, `Q_u` (Eq. 44), `V`, `V_a` (V of the actual state,
         Remark 4), `norm_A` and, with `certificate`, `beta_required` (Eq. 53's right side)."""
-        theta, thetadot, theta_a, thetadot_a = self._state(y)
+        theta, thetadot, theta_a, thetadot_a = y
         d, e, edot, q_u = self._forces(y)
         out = dict(
             theta=theta, thetadot=thetadot, theta_a=theta_a, thetadot_a=thetadot_a, e=e,
