@@ -196,6 +196,10 @@ def make_problem(
         raise ValueError(f"mode: must be 'reverse' or 'forward', got {mode!r}.")
     if not (np.isfinite(t1) and t1 > 0):
         raise ValueError(f"t1: must be positive, got {t1}.")
+    for name, v in (("rtol", rtol), ("atol", atol), ("error_rtol", error_rtol),
+                    ("error_atol", error_atol)):  # fmt: skip
+        if v is not None and not (np.isfinite(v) and v > 0):
+            raise ValueError(f"{name}: must be positive, got {v}.")
     if case not in PAPER_CASES:
         raise ValueError(f"case: must be one of {sorted(PAPER_CASES)}, got {case!r}.")
     if p is not None and not isinstance(p, Pendulum):
