@@ -224,3 +224,31 @@ def test_checkpoints_option():
     for bad in (0, -3, 2.5, "all"):
         with pytest.raises(ValueError, match="checkpoints"):
             tu.make_problem("i", N, T, checkpoints=bad)
+
+
+def test_robust_objective_is_the_mean_over_its_actual_pendulums():
+    """A batched problem solves the nominal once and the tracking error of each actual pendulum
+    against it: its objective and terms are the means of the single-pendulum problems' (to
+    round-off: the batched program is its own compilation; the nominal term is the same in
+    both), and its gradient the mean of theirs."""
+    w = {"track": 1.0, "Qu": 1.0, "effort": 1.0}
+    batch = tu.make_problem("i", N, T, uncertain=True, samples=2, seed=1)
+    gm = tu.GainMap()
+    z = gm.to_z({"k": 8.0, "eps": 1.0, "beta": 10.0})
+    (v, aux), g = tu.value_and_grad(batch, w, gm)(z)
+    assert bool(aux["ok"])
+    singles = []
+    for i in range(2):
+        pa = jax.tree_util.tree_map(lambda x, i=i: x[i], batch.p_actual)
+        one = tu.make_problem("i", N, T, uncertain=True, p_actual=pa)
+        singles.append(tu.value_and_grad(one, w, gm)(z))
+    assert float(v) == pytest.approx(np.mean([float(s[0][0]) for s in singles]), rel=1e-10)
+    for term in ("track", "Qu", "effort"):
+        mean = np.mean([float(s[0][1]["terms"][term]) for s in singles])
+        assert float(aux["terms"][term]) == pytest.approx(mean, rel=1e-10), term
+    assert float(singles[0][0][1]["terms"]["effort"]) == float(singles[1][0][1]["terms"]["effort"])
+    assert float(singles[0][0][1]["terms"]["track"]) != float(singles[1][0][1]["terms"]["track"])
+    # the gradient through each program's own steps: measured 6.5e-8 apart (a1); bound 1e-6
+    for nm in ("a1", "a12", "k"):
+        mean = np.mean([float(s[1][nm]) for s in singles])
+        assert float(g[nm]) == pytest.approx(mean, rel=1e-6), nm
