@@ -139,11 +139,10 @@ def _check_reachable(controller, thetadot0, t1, max_steps: int, *names: str) -> 
     allowed `ANGLE_PER_STEP`. Skipped for a traced `t1` or α."""
     speeds = [float(np.max(np.abs(np.asarray(v)))) for v in thetadot0]
     w = max(speeds)
-    alpha = None if controller is None else getattr(controller.V, "alpha", None)
     try:
         T = float(t1)
-        a = 0.0 if controller is None else float(alpha)
-    except (TypeError, jax.errors.ConcretizationTypeError):
+        a = 0.0 if controller is None else float(controller.V.alpha)
+    except jax.errors.ConcretizationTypeError:
         return
     angle = w * T if a <= 0 else w * (-np.expm1(-a * T)) / a
     if angle > ANGLE_PER_STEP * max_steps:

@@ -490,7 +490,7 @@ def _sweep(
     rtol: float = 1e-7, atol: float = 1e-14, nominal_rtol: float = 1e-10,
     nominal_atol: float = 1e-12, chunk_size: int | None = None, max_steps: int = 20_000,
     devices: list | None = None, progress: bool = False, callback: Callable | None = None,
-) -> tuple[float, int, int]:  # fmt: skip
+) -> tuple[float, int, int, tuple[float, int]]:  # fmt: skip
     """The engine of `sweep` and `sweep_pendulums`: `draw(indices) -> (values, actuals)` gives
     the samples of one chunk, `sink(SweepChunk)` takes its results; returns the wall time, the
     device count, the lane count and (time, samples) at the end of the first round of chunks
