@@ -1,6 +1,7 @@
 """Test configuration: float64 (through `import pendax`) and strict dtype promotion, as in
 diffrax's own tests, so that no implicit promotion hides in pendax."""
 
+import gc
 import os
 import shutil
 import tempfile
@@ -32,6 +33,35 @@ jax.config.update("jax_numpy_dtype_promotion", "strict")
 def pytest_unconfigure(config):
     if _OWN_CACHE:
         shutil.rmtree(os.environ["PENDAX_SUITE_CACHE"], ignore_errors=True)
+
+
+def _map_limit() -> int | None:
+    try:
+        return int(open("/proc/sys/vm/max_map_count").read())
+    except (OSError, ValueError):
+        return None
+
+
+_MAP_LIMIT = _map_limit()
+
+
+@pytest.fixture(autouse=True)
+def _bounded_memory_maps():
+    """Drop JAX's compiled programs when this process holds half of Linux's memory maps.
+
+    Every XLA:CPU executable keeps a dozen or more mappings, and jit caches keep every
+    executable: one xdist worker running half the suite reached the kernel's limit
+    (`vm.max_map_count`, 65,530 by default), where LLVM's next allocation for code fails and
+    aborts the worker (SIGABRT inside `backend_compile_and_load`, a different test each run).
+    107 tests of one process held 14,700 maps. Clearing re-traces later programs; their
+    compilation comes back from the suite's persistent cache."""
+    yield
+    if _MAP_LIMIT is not None:
+        with open("/proc/self/maps", "rb") as f:
+            held = sum(1 for _ in f)
+        if held > _MAP_LIMIT // 2:
+            jax.clear_caches()
+            gc.collect()
 
 
 @pytest.fixture
