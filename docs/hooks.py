@@ -146,15 +146,24 @@ def _bench(results: dict, m: re.Match, where: str) -> str:
     return f"{text} <small>(measured {r['date'][:10]}, pendax {commit})</small>"
 
 
+#: notebooks executed at once: one per core at most, so that a cell's time is its own compute
+#: (five kernels on two cores, beside the suite's other worker, tripled it past the timeout)
+#: and the kernels' compilations do not pile up in memory
+PARALLEL_NOTEBOOKS = max(1, min(2, os.cpu_count() or 1))
+
+
 async def _execute(notebooks: list) -> None:
-    """Execute the notebooks side by side, one kernel each (they are independent)."""
-    clients = [
-        NotebookClient(
+    """Execute the notebooks, `PARALLEL_NOTEBOOKS` kernels at a time (they are independent)."""
+    gate = asyncio.Semaphore(PARALLEL_NOTEBOOKS)
+
+    async def one(nb):
+        client = NotebookClient(
             nb, timeout=900, kernel_name="python3", resources={"metadata": {"path": str(NOTEBOOKS)}}
         )
-        for nb in notebooks
-    ]
-    await asyncio.gather(*(c.async_execute() for c in clients))
+        async with gate:
+            await client.async_execute()
+
+    await asyncio.gather(*(one(nb) for nb in notebooks))
 
 
 def on_pre_build(config, **kwargs):
