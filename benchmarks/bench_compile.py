@@ -38,7 +38,8 @@ def _reproduce(cache: str, out: Path, t1: float) -> dict:
     subprocess.run(cmd, env=env, check=True, capture_output=True, text=True)
     wall = time.perf_counter() - t0
     s = json.loads((out / "case_i" / "summary.json").read_text())
-    return dict(compile_s=float(s["compile_time_s"]), wall_s=wall)
+    return dict(compile_s=float(s["compile_time_s"]), wall_s=wall,
+                programs=s["meta"]["program_cache"])  # fmt: skip
 
 
 def _own_pendulum():
@@ -73,7 +74,8 @@ def run(quick: bool) -> list[dict]:
     with tempfile.TemporaryDirectory(prefix="pendax-bench-cache-") as tmp:
         cache = str(Path(tmp) / "xla")
         first = _reproduce(cache, Path(tmp) / "r1", t1)
-        second = _reproduce(cache, Path(tmp) / "r2", t1)
+        seconds = [_reproduce(cache, Path(tmp) / f"r{k}", t1) for k in range(2, 5)]
+    second = sorted(seconds, key=lambda r: r["compile_s"])[1]  # the median of three
     what = f"`pendax reproduce --case i` (t1 = {t1:g} s, no figures)"
     recs.append(
         record(
@@ -99,8 +101,10 @@ def run(quick: bool) -> list[dict]:
             goal_met=ok,
             headline=True,
             quick=quick,
-            details=f"process wall {second['wall_s']:.1f} s; what remains is tracing and "
-            "lowering the solve (the cache holds XLA's executable, keyed by the lowered program)",
+            details=f"median of 3 fresh processes; process wall {second['wall_s']:.1f} s; the "
+            f"solve came from the program cache ({second['programs']['loaded']} loaded, "
+            f"{second['programs']['exported']} exported): no tracing, what remains is loading "
+            "XLA's executable and lowering the call of the exported solve",
         )  # fmt: skip
     )
 

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ._cache import program_counts
 from ._outputs import run_metadata, write_atomic, write_json
 
 NOMINAL_UNITS = {
@@ -114,7 +115,8 @@ def run_nominal(px, case, args, out: Path, root: Path, log):
     )  # fmt: skip
     a2 = float(case.controller.V.a2)
     summary = _summary_nominal(case, res, timed, compile_s, args, "Rodas5P", a2)
-    summary["meta"] = run_metadata(NOMINAL_UNITS, args.command_line)
+    summary["meta"] = {**run_metadata(NOMINAL_UNITS, args.command_line),
+                       "program_cache": program_counts()}  # fmt: skip
     arrays = dict(
         t=res.t, theta=res.theta, thetadot=res.thetadot, Qc=res.Q_c, V=res.V, norm_A=res.norm_A,
         lam=res.lam,
@@ -184,7 +186,8 @@ def run_uncertain(px, case, args, out: Path, root: Path, log):
         "peak_abs_Qc": np.abs(np.asarray(res.Q_c)).max(axis=0).tolist(),
         "note": "beta_required is max over saved times of Eq. (53)'s right side",
     }
-    summary["meta"] = run_metadata(UNCERTAIN_UNITS, args.command_line)
+    summary["meta"] = {**run_metadata(UNCERTAIN_UNITS, args.command_line),
+                       "program_cache": program_counts()}  # fmt: skip
     arrays = dict(
         t=res.t, theta=res.theta, thetadot=res.thetadot, theta_a=res.theta_a,
         thetadot_a=res.thetadot_a, e=res.e, edot=res.edot, Qc=res.Q_c, Qu=res.Q_u, V=res.V,

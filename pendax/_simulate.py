@@ -10,6 +10,7 @@ in diffrax's `Solution`), so they pass through `jit` and `vmap`.
 from __future__ import annotations
 
 import time
+from typing import Any, NamedTuple
 
 import diffrax
 import equinox as eqx
@@ -18,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
+from ._cache import cached_program
 from ._closed_loop import (
     CoupledLoop,
     NominalLoop,
@@ -232,12 +234,14 @@ def _cut(ts, ys, k):
     return jax.tree.map(lambda a: jnp.asarray(np.asarray(a)[:k]), (ts, ys))
 
 
-def _check_tolerances(rtol, atol, t1):
+def _check_tolerances(rtol, atol, t1, dt0=None):
     for name, v in (("rtol", rtol), ("atol", atol)):
         if not (np.isfinite(v) and v > 0):
             raise ValueError(f"{name}: must be positive, got {v}.")
     if not (np.isfinite(t1) and t1 > 0):
         raise ValueError(f"t1: must be positive, got {t1}.")
+    if dt0 is not None and not (np.isfinite(dt0) and dt0 > 0):
+        raise ValueError(f"dt0: must be positive (or None), got {dt0}.")
 
 
 def _default_ts(t1: float, dt_save: float) -> np.ndarray:
@@ -249,21 +253,37 @@ def _default_ts(t1: float, dt_save: float) -> np.ndarray:
     return np.append(ts, t1)
 
 
-@eqx.filter_jit
+class _Solved(NamedTuple):
+    """What the simulations read of diffrax's `Solution`."""
+
+    ts: Any
+    ys: Any
+    result: diffrax.RESULTS
+
+
+_RESULT_TREE = jax.tree.structure(diffrax.RESULTS.successful)
+
+
 def _solve(loop, y0, t1, saveat, solver, ss, dt0, max_steps, progress):
+    """The solve as tuples and dicts of arrays (`_cache.cached_program`'s outputs)."""
     sol = solve_loop(loop, y0, t1, saveat=saveat, solver=solver, stepsize_controller=ss,
                      dt0=dt0, max_steps=max_steps, progress=progress)  # fmt: skip
-    return sol, solver_stats(solver, sol)
+    return sol.ts, sol.ys, jax.tree.leaves(sol.result), solver_stats(solver, sol)
 
 
 def _timed_solve(loop, y0, t1, saveat, solver, ss, dt0, max_steps, progress):
     """The jitted solve, its work counters and its wall time (compilation included on a first
-    call); `t1` and `dt0` go in traced (`_traced`)."""
+    call); `t1` and `dt0` go in traced (`_traced`). Through the program cache where it is on,
+    except for a progress meter (a host callback) and a user weight N (whose SPD check a
+    cached program would turn into NaNs: `_cache._runtime_checks_as_nan`)."""
     t0 = time.perf_counter()
-    sol, stats = _solve(
-        loop, y0, _traced(t1), saveat, solver, ss, _traced(dt0), max_steps, progress
-    )
-    jax.block_until_ready(sol.ys)
+    cache = not progress and getattr(loop.controller, "N", None) is None
+    ts, ys, result, stats = cached_program(
+        _solve, loop, y0, _traced(t1), saveat, solver, ss, _traced(dt0), max_steps, progress,
+        cache=cache,
+    )  # fmt: skip
+    jax.block_until_ready(ys)
+    sol = _Solved(ts, ys, jax.tree.unflatten(_RESULT_TREE, result))
     return sol, stats, time.perf_counter() - t0
 
 
@@ -358,7 +378,7 @@ def simulate(
 
     **Returns:** a `NominalResult`.
     """
-    _check_tolerances(rtol, atol, t1)
+    _check_tolerances(rtol, atol, t1, dt0)
     theta0 = _state_vector("theta0", theta0, p.n)
     thetadot0 = _state_vector("thetadot0", thetadot0, p.n, jnp.zeros(p.n))
     solver = Rodas5P() if solver is None else solver
@@ -462,7 +482,7 @@ def simulate_uncertain(
 
     **Returns:** an `UncertainResult`.
     """
-    _check_tolerances(rtol, atol, t1)
+    _check_tolerances(rtol, atol, t1, dt0)
     if p_actual.n != p.n:
         raise ValueError(f"p_actual: has n = {p_actual.n} bodies, the nominal pendulum has {p.n}.")
     theta0 = _state_vector("theta0", theta0, p.n)

@@ -173,8 +173,9 @@ def test_sweep_writes_the_report(tmp_path, capsys, monkeypatch):
 
 def test_the_compilation_cache_serves_a_second_run_and_changes_nothing(tmp_path):
     """`pendax reproduce` keeps its compiled programs in PENDAX_CACHE_DIR: `--no-cache` writes
-    none, a first run writes them, a second adds none (every program came from the cache), and
-    all three summaries hold the same numbers."""
+    none, a first run writes them (XLA's executables and the exported solve), a second adds
+    none and traces no solve (it loads the exported one), and all three runs hold the same
+    numbers, the trajectories bit for bit."""
     cache = tmp_path / "xla"
     env = {**os.environ, "PENDAX_CACHE_DIR": str(cache)}
 
@@ -184,16 +185,26 @@ def test_the_compilation_cache_serves_a_second_run_and_changes_nothing(tmp_path)
         r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=900)
         assert r.returncode == 0, r.stderr[-2000:]
         s = json.loads((tmp_path / out / "case_i" / "summary.json").read_text())
-        return {k: v for k, v in s.items() if k != "meta" and not k.endswith("time_s")}
+        arrays = np.load(tmp_path / out / "case_i" / "trajectory.npz")
+        numbers = {k: v for k, v in s.items() if k != "meta" and not k.endswith("time_s")}
+        return numbers, {k: arrays[k] for k in arrays.files}, s["meta"]["program_cache"]
 
-    off = run("off", "--no-cache")
+    def files():
+        return sorted(str(p.relative_to(cache)) for p in cache.rglob("*") if p.is_file())
+
+    off, off_arrays, off_programs = run("off", "--no-cache")
     assert not cache.exists() or not any(cache.iterdir())
-    first = run("first")
-    written = sorted(p.name for p in cache.iterdir())
-    assert written
-    second = run("second")
-    assert sorted(p.name for p in cache.iterdir()) == written
+    assert off_programs == {"loaded": 0, "exported": 0, "uncached": 2}  # compile + timed run
+    first, first_arrays, first_programs = run("first")
+    written = files()
+    assert written and any(f.startswith("programs/") for f in written)
+    assert first_programs["exported"] == 1 and first_programs["loaded"] == 0
+    second, second_arrays, second_programs = run("second")
+    assert files() == written
+    assert second_programs == {"loaded": 1, "exported": 0, "uncached": 0}  # traced by no one
     assert first == off and second == off
+    for k, v in off_arrays.items():  # bit for bit
+        assert np.array_equal(first_arrays[k], v) and np.array_equal(second_arrays[k], v), k
 
 
 @pytest.mark.parametrize(
