@@ -173,6 +173,11 @@ TRACKING_STATS = ("max_abs_e", "max_abs_edot", "max_norm_s", "peak_abs_Qu", "bet
 """What `TrackingErrorLoop.observe` returns at each step, in this order."""
 
 
+ERROR_DT0 = 1e-6
+"""The first step of a tracking-error solve (`TrackingErrorLoop`): e starts at 0, and the
+sliding-mode add-on's rate β/ε (1e9 /s with the paper's ε, β) sets how fast it moves."""
+
+
 class TrackingErrorLoop(eqx.Module):
     r"""Tracking-error dynamics of one actual system against a fixed nominal run,
     $y = (e_a, \dot e_a)$:

@@ -55,7 +55,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from ._closed_loop import NominalLoop, TrackingErrorLoop, solve_loop
+from ._closed_loop import ERROR_DT0, NominalLoop, TrackingErrorLoop, solve_loop
 from ._control import DEFAULT_DELTA, LyapunovController
 from ._equilibrium import static_equilibrium
 from ._gains import GAIN_NAMES, GainMap, controllers
@@ -390,7 +390,7 @@ def _tracking_run(nominal: diffrax.Solution, problem: TuningProblem, ctrl, smc, 
     )
     sol = solve_loop(
         loop, ((z, z), jnp.zeros(2)), problem.t1, saveat=saveat, rtol=problem.error_rtol,
-        atol=problem.error_atol, dt0=1e-6, max_steps=problem.max_steps,
+        atol=problem.error_atol, dt0=ERROR_DT0, max_steps=problem.max_steps,
         adjoint=_adjoint(problem),
     )  # fmt: skip
     I = sol.ys[1][1][-1]

@@ -37,7 +37,13 @@ import numpy as np
 from jaxtyping import ArrayLike
 from tqdm.auto import tqdm
 
-from ._closed_loop import TRACKING_STATS, NominalLoop, TrackingErrorLoop, solve_loop
+from ._closed_loop import (
+    ERROR_DT0,
+    TRACKING_STATS,
+    NominalLoop,
+    TrackingErrorLoop,
+    solve_loop,
+)
 from ._control import LyapunovController, SlidingModeController
 from ._distributed import (
     LANES,
@@ -107,7 +113,7 @@ class _TrackOne:
             subs=[diffrax.SubSaveAt(steps=True, fn=loop.observe), diffrax.SubSaveAt(t1=True)]
         )
         sol = solve_loop(loop, (z, z), self.t1, saveat=saveat, rtol=self.rtol, atol=self.atol,
-                         dt0=1e-6, max_steps=self.max_steps)  # fmt: skip
+                         dt0=ERROR_DT0, max_steps=self.max_steps)  # fmt: skip
         filled = jnp.isfinite(sol.ts[0])[:, None]
         per = jnp.max(jnp.where(filled, sol.ys[0], -jnp.inf), axis=0)
         theta_T = sol.ys[1][0][-1] + nominal.ys[0][-1]
