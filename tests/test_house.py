@@ -1,6 +1,6 @@
 """The house rules of the package's imports: they flow one way (no circle among `pendax/`
 modules) and sit at the top of their modules (none inside a function, outside `_cli.py`, other
-than of `plots`, which pulls in matplotlib)."""
+than of `plots`, which pulls in matplotlib), and no module is over 600 lines."""
 
 import ast
 from pathlib import Path
@@ -94,3 +94,15 @@ def test_the_check_finds_a_circle(tmp_path, monkeypatch):
     edges, inner = _graph()
     assert edges["pendax._a"] == {"pendax._b"} and edges["pendax._b"] == {"pendax._a"}
     assert inner == ["_b.py:2"]
+
+
+def test_no_module_over_600_lines():
+    """One concern per file: no module of `pendax/` or `benchmarks/` passes 600 lines."""
+    roots = (PKG, PKG.parent / "benchmarks")
+    long = {
+        str(p.relative_to(PKG.parent)): n
+        for root in roots
+        for p in root.rglob("*.py")
+        if (n := len(p.read_text().splitlines())) > 600
+    }
+    assert not long, long
