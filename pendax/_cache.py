@@ -15,10 +15,12 @@ dtypes of its arguments, every static (non-array) part of them described by valu
 by module, name and, for local ones, code and closure), pendax's source files, the versions
 of jax, jaxlib, diffrax, equinox, lineax and optimistix, the backend and the x64 flag.
 Anything that cannot be described so (an object of a user's own module, say) is not cached:
-the call runs as plain `eqx.filter_jit` instead. XLA's cache never changes a result. An
-exported solve holds diffrax's argument checks as NaN selects instead of host callbacks
-(`_runtime_checks_as_nan`), which XLA may round differently in the last bits: bit for bit in
-case (i) at n = 10 (the O(n) route), 9e-13 rad apart at n = 3 (the dense route).
+the call runs as plain `eqx.filter_jit` instead. The key knows pendax by its source files, not
+by what a process patches at run time: turn the cache off in a process that replaces pendax's
+functions. XLA's cache never changes a result. An exported solve holds diffrax's argument
+checks as NaN selects instead of host callbacks (`_runtime_checks_as_nan`), which XLA may round
+differently in the last bits: bit for bit in case (i) at n = 10 (the O(n) route), 9e-13 rad
+apart at n = 3 (the dense route).
 
 The `pendax` command enables both by default in `cache_dir()`; `--no-cache` or
 `PENDAX_NO_CACHE=1` turn them off. Library users call `enable_compilation_cache()` once,

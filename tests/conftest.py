@@ -26,6 +26,7 @@ import pytest  # noqa: E402
 from helpers import random_pendulum  # noqa: E402,F401  (kept importable from conftest)
 
 import pendax  # noqa: E402,F401  (enables x64)
+from pendax import _cache  # noqa: E402
 
 jax.config.update("jax_numpy_dtype_promotion", "strict")
 
@@ -62,6 +63,15 @@ def _bounded_memory_maps():
         if held > _MAP_LIMIT // 2:
             jax.clear_caches()
             gc.collect()
+
+
+@pytest.fixture(autouse=True)
+def _no_program_cache_left_on():
+    """A test that runs the CLI in this process (`pendax._cli.main`) turns the program cache
+    on (`enable_compilation_cache`); later tests of the worker get it off again, so that a
+    solve traced under a test's monkeypatch is never exported for other processes."""
+    yield
+    _cache._STATE["programs"] = None
 
 
 @pytest.fixture
