@@ -3,6 +3,8 @@ site_description: Differentiable JAX simulator for the dynamics and control of n
 docs_dir: docs
 site_dir: site
 strict: true
+validation:
+  anchors: warn
 
 theme:
   name: material

@@ -3,6 +3,7 @@ modules) and sit at the top of their modules (none inside a function, outside `_
 than of `plots`, which pulls in matplotlib), and no module is over 600 lines."""
 
 import ast
+import re
 from pathlib import Path
 
 PKG = Path(__file__).resolve().parent.parent / "pendax"
@@ -106,3 +107,23 @@ def test_no_module_over_600_lines():
         if (n := len(p.read_text().splitlines())) > 600
     }
     assert not long, long
+
+
+def test_every_test_that_claims_md_names_exists():
+    """tests/CLAIMS.md names tests as `tests/test_x.py::name` (then `::other` for more of the
+    same file): each must be a test function of that file, so the table cannot point at a test
+    that was renamed or removed."""
+    text = (PKG.parent / "tests" / "CLAIMS.md").read_text()
+    missing, named = [], 0
+    for cell in re.findall(r"\|([^|\n]*)", text):
+        current = None
+        for m in re.finditer(r"`(tests/test_\w+\.py)?::(\w+)", cell):
+            current = m.group(1) or current
+            if current is None:
+                continue
+            named += 1
+            source = (PKG.parent / current).read_text()
+            if not re.search(rf"^(async )?def {m.group(2)}\(", source, re.M):
+                missing.append(f"{current}::{m.group(2)}")
+    assert named > 100, named
+    assert not missing, missing
