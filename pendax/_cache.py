@@ -70,8 +70,8 @@ def enable_compilation_cache(
     """Keep compiled programs, and the exported solves (`cached_program`), in `path`
     (default `cache_dir()`) for later processes; returns the folder. With `off=True`, or
     `PENDAX_NO_CACHE` set (to anything but "" or "0"), turns every persistent cache off
-    instead (JAX's own `JAX_COMPILATION_CACHE_DIR` included) and returns None; also None, caching nothing and failing nothing, if the folder cannot be
-    created."""
+    instead (JAX's own `JAX_COMPILATION_CACHE_DIR` included) and returns None; also None,
+    caching nothing and failing nothing, if the folder cannot be created."""
     if off or os.environ.get("PENDAX_NO_CACHE", "") not in ("", "0"):
         jax.config.update("jax_enable_compilation_cache", False)
         _STATE["programs"] = None

@@ -86,6 +86,10 @@ def test_uncertain_files_and_summary(outdir):
     assert s["within_bounds"] and max(s["max_abs_e"]) <= s["bound_e"]
     assert s["beta_required"] < s["beta"]
     assert 84.0 / 3 < s["beta_required"] < 84.0 * 3  # measured 84 (case i), beta = 1e5
+    # the run's own program-cache traffic (one coupled solve, exported or loaded, called twice),
+    # not the process's so far (which holds the nominal run's as well)
+    pc = s["meta"]["program_cache"]
+    assert pc["loaded"] + pc["exported"] == 1 and pc["uncached"] == 0, pc
 
 
 @pytest.mark.parametrize(
