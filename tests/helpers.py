@@ -40,3 +40,78 @@ def polygon_pendulum(c_hat=0.0, d_hat=0.0) -> pendax.Pendulum:
         ),
     ]
     return pendax.Pendulum.from_bodies(bodies, c_hat=c_hat, d_hat=d_hat)
+
+
+def counting_vector_field(f):
+    """`(counted, counts)`: the vector field `f(t, y, args)` with every evaluation that really
+    runs counted on the host (a `jax.debug.callback` in a `custom_jvp` identity on `(t, y)`),
+    independently of any solver's own bookkeeping.
+
+    `counts["f"]`: plain evaluations; `counts["dt"]`: JVP passes with a tangent in `t` only (a
+    ∂f/∂t); `counts["dy"]`: passes with a tangent in `y` (a `jax.jacfwd` is one pass: its `n`
+    tangents are one `vmap`ped JVP, and its primal is that pass's own evaluation); `counts["dtdy"]`:
+    tangents in both. The tangents' zeros are symbolic (`symbolic_zeros=True`), so the kind is
+    decided when tracing. The callbacks take no operands, so a `vmap`ped call counts once, not
+    once per batch element. Read the counts after `jax.effects_barrier()`."""
+    import jax
+    import jax.numpy as jnp
+    from jax.custom_derivatives import SymbolicZero
+
+    counts = {"f": 0, "dt": 0, "dy": 0, "dtdy": 0}
+
+    def bump(kind):
+        def cb():
+            counts[kind] += 1
+
+        return cb
+
+    @jax.custom_jvp
+    def tick(t, y):
+        jax.debug.callback(bump("f"))
+        return t, y
+
+    def tick_jvp(primals, tangents):
+        t, y = primals
+        dt, dy = tangents
+        t_zero = isinstance(dt, SymbolicZero)
+        y_zero = all(
+            isinstance(x, SymbolicZero)
+            for x in jax.tree.leaves(dy, is_leaf=lambda x: isinstance(x, SymbolicZero))
+        )
+        kind = "dy" if t_zero else ("dt" if y_zero else "dtdy")
+        jax.debug.callback(bump(kind))
+
+        def inst(x, p):
+            return jnp.zeros_like(p) if isinstance(x, SymbolicZero) else x
+
+        dt = inst(dt, t)
+        dy = jax.tree.map(inst, dy, y, is_leaf=lambda x: isinstance(x, SymbolicZero))
+        return (t, y), (dt, dy)
+
+    tick.defjvp(tick_jvp, symbolic_zeros=True)
+
+    def counted(t, y, args):
+        t, y = tick(t, y)
+        return f(t, y, args)
+
+    return counted, counts
+
+
+def counting_lu(counts):
+    """`lineax.LU()` that adds 1 to `counts["lu"]` (host side) at every factorisation it
+    really makes (`init`; the stage solves are `compute`). A new class per call, so each
+    counter traces its own program."""
+    import jax
+    import lineax as lx
+
+    counts.setdefault("lu", 0)
+
+    def bump():
+        counts["lu"] += 1
+
+    class CountingLU(lx.LU):
+        def init(self, operator, options):
+            jax.debug.callback(bump)
+            return super().init(operator, options)
+
+    return CountingLU()

@@ -8,10 +8,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import counting_lu, counting_vector_field
 from scipy.integrate import solve_ivp
 
 import pendax  # noqa: F401  (enables float64)
-from pendax._solver import Rodas4, Rodas5P, rosenbrock_stats
+from pendax._solver import ROS34PW2, Rodas4, Rodas5P, rosenbrock_stats
 from pendax._solver.rosenbrock import AbstractRosenbrock
 
 
@@ -19,7 +20,12 @@ def _solve(solver, f, y0, t1, *, dt0=None, rtol=None, atol=None, ts=None, args=N
     controller = (
         diffrax.ConstantStepSize() if rtol is None else diffrax.PIDController(rtol=rtol, atol=atol)
     )
-    saveat = diffrax.SaveAt(ts=ts) if ts is not None else diffrax.SaveAt(t1=True)
+    state = kw.pop("saveat_state", False)
+    saveat = (
+        diffrax.SaveAt(ts=ts, solver_state=state)
+        if ts is not None
+        else diffrax.SaveAt(t1=True, solver_state=state)
+    )
     kw.setdefault("max_steps", 100_000)
     return diffrax.diffeqsolve(
         diffrax.ODETerm(f), solver, 0.0, t1, dt0, y0, args,
@@ -125,7 +131,10 @@ def test_robertson_and_dense_output(solver):
         (0.0, 1e5), [1.0, 0.0, 0.0], method="Radau", rtol=1e-12, atol=1e-16, t_eval=ts,
     ).y.T  # fmt: skip
     rtol, atol = 1e-8, 1e-12
-    sol = _solve(solver, _rober, jnp.array([1.0, 0.0, 0.0]), 1e5, rtol=rtol, atol=atol,
+    # counted on the host (tests/helpers.py): the same solve, plus a callback per evaluation
+    rober, counts = counting_vector_field(_rober)
+    solver = type(solver)(linear_solver=counting_lu(counts))
+    sol = _solve(solver, rober, jnp.array([1.0, 0.0, 0.0]), 1e5, rtol=rtol, atol=atol,
                  ts=jnp.asarray(ts), args=_ROBER_ARGS)  # fmt: skip
     assert diffrax.is_successful(sol.result)
     ys = np.asarray(sol.ys)
@@ -139,8 +148,76 @@ def test_robertson_and_dense_output(solver):
     st = rosenbrock_stats(solver, sol)
     assert int(st["steps"]) == int(sol.stats["num_steps"]) < 1000
     assert int(st["steps_accepted"]) + int(st["steps_rejected"]) == int(st["steps"])
-    assert int(st["rhs_evaluations"]) == solver.tableau.num_stages * int(st["steps"])
-    assert int(st["jacobian_evaluations"]) == int(st["lu_factorisations"]) == int(st["steps"])
+    assert int(st["steps_rejected"]) > 0  # so that rejected steps' work is counted too
+    # The counters against what ran (rejected steps included): factorisations, Jacobian
+    # passes (each with its ∂f/∂t at the same point, whose primal is the step's first stage)
+    # and plain evaluations. Nothing else runs: with dt0=None diffrax 0.7.2 makes no
+    # `solver.func` calls (its initial-step routine sees a wrapped term, not an ODETerm, and
+    # starts with 0.01), so all of `f` is stages 2..s. Measured: 234 steps (8 rejected) for
+    # Rodas5P, 553 (7) for Rodas4; a count off by one stage per step is off by ~230.
+    jax.effects_barrier()
+    assert counts["lu"] == int(st["lu_factorisations"]), (counts, st)
+    assert counts["dy"] == counts["dt"] == int(st["jacobian_evaluations"]), (counts, st)
+    assert counts["dtdy"] == 0
+    assert counts["f"] + counts["dt"] == int(st["rhs_evaluations"]), (counts, st)
+
+
+def test_counting_vector_field_counts_by_hand():
+    """The host-side counter of tests/helpers.py counts one per evaluation that runs: a jitted
+    call once, a JVP once (as its kind), a `jacfwd` once (not once per tangent), a vmapped call
+    once; and inside `diffeqsolve` with constant steps, exactly the work the tableau implies:
+    per step s - 1 plain stage evaluations, one ∂f/∂t pass and one Jacobian pass at (t0, y0)
+    (whose primal is stage 1), one LU."""
+    f, counts = counting_vector_field(_cycle)
+    y = _CYCLE_Y0
+
+    def took(**expected):
+        jax.effects_barrier()
+        got = {k: v for k, v in counts.items() if v}
+        counts.update(dict.fromkeys(counts, 0))
+        assert got == expected, got
+
+    jax.jit(f)(0.0, y, None)
+    took(f=1)
+    jax.jvp(lambda t: f(t, y, None), (0.3,), (1.0,))
+    took(dt=1)
+    jax.jit(jax.jacfwd(lambda y: f(0.3, y, None)))(y)
+    took(dy=1)
+    jax.vmap(lambda y: f(0.0, y, None))(jnp.ones((5, 2)))
+    took(f=1)
+    for cls, s in ((Rodas5P, 8), (Rodas4, 6)):
+        solver = cls(linear_solver=counting_lu(counts))
+        sol = _solve(solver, f, y, 1.0, dt0=jnp.asarray(0.25))
+        st = rosenbrock_stats(solver, sol)
+        took(f=4 * (s - 1), dt=4, dy=4, lu=4)
+        assert (int(st["rhs_evaluations"]), int(st["jacobian_evaluations"])) == (4 * s, 4)
+        assert int(st["lu_factorisations"]) == int(st["steps"]) == 4
+
+
+@pytest.mark.parametrize("adaptive", [False, True])
+def test_w_method_counters_against_a_host_count(adaptive):
+    """ROS34PW2's counters (Jacobians kept in the solver state) against the host count: exact
+    with constant steps (init: f0, one Jacobian; per step 3 stages + f1; a refresh every
+    `max_jacobian_age` = 2 steps), bracketed by the `_max` counters when steps are rejected
+    (a rejected step's refresh is rolled back with its state)."""
+    f, counts = counting_vector_field(_forced)
+    solver = ROS34PW2(max_jacobian_age=2, linear_solver=counting_lu(counts))
+    kw = dict(rtol=1e-6, atol=1e-9) if adaptive else dict(dt0=jnp.asarray(0.25))
+    sol = _solve(solver, f, jnp.array([0.0]), 1.0, saveat_state=True, **kw)
+    jax.effects_barrier()
+    st = rosenbrock_stats(solver, sol)
+    steps = int(sol.stats["num_steps"])
+    assert counts["lu"] == int(st["lu_factorisations"]) == steps
+    assert counts["f"] == 4 * steps + 1 and counts["dt"] == counts["dy"] and not counts["dtdy"]
+    jac, jac_max = int(st["jacobian_evaluations"]), int(st["jacobian_evaluations_max"])
+    rhs, rhs_max = int(st["rhs_evaluations"]), int(st["rhs_evaluations_max"])
+    if not adaptive:
+        assert steps == 4 and counts["dy"] == jac == jac_max == 1 + 1
+        assert counts["f"] + counts["dt"] == rhs == rhs_max == 4 * 4 + 1 + 2
+    else:
+        assert int(sol.stats["num_rejected_steps"]) > 0
+        assert jac <= counts["dy"] <= jac_max, (counts, st)
+        assert rhs <= counts["f"] + counts["dt"] <= rhs_max, (counts, st)
 
 
 def test_van_der_pol_stiff():
