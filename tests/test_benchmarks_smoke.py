@@ -106,12 +106,20 @@ def test_solvers_work_precision_tiny(tmp_path):
     """The work-precision machinery on HIRES at two tolerances: every solver gives a point,
     errors fall with rtol, pendax's counts are exact, diffrax's are counted, and the records
     compare at equal error; plus the equal-error interpolation on a made-up curve."""
+    import dataclasses
+
+    import jax
+    import jax.numpy as jnp
+    from helpers import counting_lu, counting_vector_field
+
     import pendax  # noqa: F401  (float64)
     from benchmarks import _harness as H
     from benchmarks import _solver_cases as sc
+    from benchmarks import _solver_runs as sr
     from benchmarks import _workprecision as wp
     from benchmarks import bench_solvers as bs
     from benchmarks import stiff_problems as sp
+    from pendax.solvers import Rodas5P
 
     front = wp._frontier([dict(success=True, error=e, time_s=t) for e, t in
                           [(1e-2, 1.0), (1e-4, 4.0), (1e-3, 5.0)]])  # fmt: skip
@@ -129,8 +137,24 @@ def test_solvers_work_precision_tiny(tmp_path):
         assert len(pts) == 2 and all(p["success"] for p in pts), (label, pts)
         assert pts[1]["error"] < pts[0]["error"], label
         assert all(p["evals"] > 0 for p in pts), label
-    rodas = curves["Rodas5P"][0]
-    assert rodas["rhs"] == 8 * rodas["steps"] and rodas["jac"] == rodas["steps"]
+    # pendax's counts (rosenbrock_stats) against a host count of the same solve, HIRES's
+    # right-hand side instrumented (tests/helpers.py): per step 7 plain stage evaluations, one
+    # ∂f/∂t and one Jacobian pass (their shared primal is stage 1), one LU
+    case = sc._stiff_case(sp.hires())
+    f, counts = counting_vector_field(case.f)
+    solver = Rodas5P(linear_solver=counting_lu(counts))
+    solve = sr._jax_solve_fn(
+        sr.JaxSolver("Rodas5P", "pendax", lambda: solver), dataclasses.replace(case, f=f)
+    )
+    for pt in curves["Rodas5P"]:
+        counts.update(dict.fromkeys(counts, 0))
+        _, stats, _ = solve(
+            case.y0, case.t1, jnp.asarray(case.ts), case.args, pt["rtol"], pt["atol"]
+        )
+        jax.effects_barrier()
+        assert int(stats["steps"]) == pt["steps"] == counts["lu"] == counts["dy"], (counts, pt)
+        assert pt["rhs"] == counts["f"] + counts["dt"] and pt["jac"] == counts["dy"], (counts, pt)
+        assert counts["dt"] == counts["dy"] and counts["f"] == 7 * counts["dy"], counts
     assert kv["ratio"] is not None and kv["comparisons"]
     assert (tmp_path / "solvers_hires.png").stat().st_size > 10_000
 
