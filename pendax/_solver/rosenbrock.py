@@ -323,6 +323,9 @@ class RosenbrockInterpolation(diffrax.AbstractLocalInterpolation):
     With θ = (t - t0)/(t1 - t0) and `k` holding the `q` stage combinations `H U`:
     `y(θ) = (1-θ) y0 + θ (y1 + (1-θ)(k_0 + θ (k_1 + ... + θ k_{q-1})))` (`q = 1` for the
     W-method `ROS34PW2`).
+
+    `evaluate` returns its value through `jax.lax.optimization_barrier`, so that under `jit`
+    every consumer of y(t) sees the same rounding (see the comment there).
     """
 
     t0: Any
@@ -344,7 +347,15 @@ class RosenbrockInterpolation(diffrax.AbstractLocalInterpolation):
                 inner = k[j] + th_ * inner
             return (1 - th_) * y0 + th_ * (y1 + (1 - th_) * inner)
 
-        return jtu.tree_map(_eval, self.y0, self.y1, self.k)
+        # The barrier makes XLA compute y(θ) (and, under a JVP, dy/dθ) once and hand the same
+        # bits to every consumer. Without it XLA fuses the polynomial into each consumer and
+        # recomputes it there, and XLA:CPU contracts `(1-θ) y0 + θ (...)` into a fused
+        # multiply-add on a different product in different fusions (values 1 ulp apart). JAX's
+        # JVP of `jnp.max`/`jnp.min` finds the maximiser by `operand == max(operand)` on such a
+        # recomputed operand: no element matched, the tangent was 0/0 = NaN (at 71 of 401
+        # points of a Rodas5P step), and a Newton event root find stalled on it (issue 21;
+        # tests/test_events.py).
+        return jax.lax.optimization_barrier(jtu.tree_map(_eval, self.y0, self.y1, self.k))
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
