@@ -16,6 +16,11 @@ import pendax as px
 
 N_BODIES = (1, 3, 6)
 
+# Tolerances: the comparisons with a closed form, a hand derivation or a NumPy solve measure at
+# round-off here (jaxlib 0.12.0.1: rel_err 0 ... 7e-16, assert_allclose at most 4e-13 relative,
+# the constraint residuals ≤ 2e-15 of their scale), so their 1e-9 ... 1e-15 bounds are left as
+# they are: a factor for other LAPACK/XLA builds, not a measurement to tighten to.
+
 
 def _random_state(rng, n):
     theta = rng.uniform(-np.pi, np.pi, n)
@@ -421,7 +426,8 @@ def test_finite_values_and_gradients_at_singular_manifold(rng, n, delta):
 
 
 def test_control_near_manifold_is_bounded(rng):
-    """Just off A = 0 the control stays bounded (0/0 with a finite limit), not blowing up."""
+    """Just off A = 0 the control stays bounded (0/0 with a finite limit), not blowing up:
+    10^-4 and 10^-6 off the manifold it is within a few % of the control 10^-3 off it."""
     n = 4
     p = random_pendulum(rng, n, damped=True)
     theta_f, states = _singular_states(rng, n, (1.0, 1.0, 0.5))
@@ -432,7 +438,10 @@ def test_control_near_manifold_is_bounded(rng):
     for h in (1e-4, 1e-6):
         qc = px.LyapunovController(V, delta=1e-15)(p, theta, thd + h * u)
         assert np.all(np.isfinite(np.asarray(qc)))
-        assert np.max(np.abs(np.asarray(qc))) < 1e3 * (1 + np.max(np.abs(np.asarray(ref))))
+        # measured 3.5e-2 (h = 1e-4) and 3.9e-2 (1e-6): max |Q_c| 160.7 and 160.0 against
+        # 166.4 at h = 1e-3, and 160.017 on A = 0 itself (the bound was max |Q_c| < 1e3 (1 +
+        # max |ref|), 6,000 times the measured 0.96 (1 + max |ref|))
+        assert rel_err(qc, ref) <= 0.1, rel_err(qc, ref)
 
 
 # --------------------------------------------------------------------------------------------
