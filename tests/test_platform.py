@@ -7,6 +7,7 @@ pendax now uses LAPACK everywhere, batched by `vmap`. These programs run in subp
 timeout, so a hang fails the test instead of stalling the suite.
 """
 
+import json
 import subprocess
 import sys
 import textwrap
@@ -46,18 +47,45 @@ _TWO_FACTORISATIONS = textwrap.dedent(
     for _ in range(2000):
         out = f(a, b, r)
     out.block_until_ready()
-    print("DONE", float(out))
+    import numpy as np
+    A, B, R = (np.asarray(v) for v in (a, b, r))
+    ref = (np.linalg.cholesky(A).sum() + np.linalg.cholesky(B).sum()
+           + np.linalg.solve(A, R[..., None]).sum() + np.linalg.solve(B, R[..., None]).sum())
+    print("DONE", repr(float(out)), repr(float(ref)))
     """
 )
 
 _VMAPPED_SWEEP = textwrap.dedent(
     """
+    import json
+    import diffrax, jax, jax.numpy as jnp, numpy as np
     import pendax as px
     case = px.paper_case("i", n=3)
-    res = px.sweep(case.p, case.controller, case.smc, case.theta0, px.paper_uncertainty(3), 16,
+    model = px.paper_uncertainty(3)
+    res = px.sweep(case.p, case.controller, case.smc, case.theta0, model, 16,
                    seed=1, t1=0.5, chunk_size=8)
     assert res.stats["success"].all() and res.stats["within_bounds"].all()
-    print("DONE", res.stats["steps"].tolist())
+    # the same samples drawn directly, and three of them solved alone (no vmap, no batched
+    # factorisation) through the public loop: the tracking-error solve of the sweep
+    vals, actuals = model.sample(jax.random.PRNGKey(1), case.p, 16)
+    nominal = px.solve_nominal_dense(case.p, case.controller, case.theta0, 0.5, 1e-10, 1e-12)
+
+    @jax.jit
+    def alone(p_a):
+        loop = px.TrackingErrorLoop(nominal, case.p, p_a, case.controller, case.smc)
+        z = jnp.zeros(3)
+        sol = px.solve_loop(loop, (z, z), 0.5, rtol=1e-7, atol=1e-14, dt0=1e-6,
+                            max_steps=20_000, saveat=diffrax.SaveAt(
+                                steps=True, fn=lambda t, y, args: jnp.max(jnp.abs(y[0]))))
+        return jnp.max(jnp.where(jnp.isfinite(sol.ts), sol.ys, -jnp.inf)), sol.stats["num_steps"]
+
+    picks = [0, 7, 15]
+    single = [alone(jax.tree.map(lambda x: x[i], actuals)) for i in picks]
+    print("DONE", json.dumps(dict(
+        density_diff=float(np.abs(np.asarray(vals["density"]) - res.params["density"]).max()),
+        max_abs_e=[float(res.stats["max_abs_e"][i]) for i in picks],
+        steps=[int(res.stats["steps"][i]) for i in picks],
+        max_abs_e_alone=[float(e) for e, _ in single], steps_alone=[int(s) for _, s in single])))
     """
 )
 
@@ -68,14 +96,30 @@ def _run(script: str, timeout: float) -> subprocess.CompletedProcess:
     )
 
 
-def test_two_independent_batched_factorisations_run_to_completion():
-    r = _run(_TWO_FACTORISATIONS, timeout=300)
+def _done(r: subprocess.CompletedProcess) -> str:
     assert r.returncode == 0 and "DONE" in r.stdout, r.stderr[-2000:]
+    return r.stdout.split("DONE", 1)[1].strip()
+
+
+def test_two_independent_batched_factorisations_run_to_completion():
+    """The program finishes, and with NumPy's value (the sums of the batched Cholesky factors
+    and of the batched solves)."""
+    out, ref = (float(x) for x in _done(_run(_TWO_FACTORISATIONS, timeout=300)).split())
+    # measured: equal (61416.60866148614 both): sums of 2 x 256 x 230 terms at round-off, so
+    # a factor is left for other LAPACK builds
+    assert out == pytest.approx(ref, rel=1e-12, abs=0), (out, ref)
 
 
 def test_vmapped_sweep_with_lapack_factorisations_runs_to_completion():
-    r = _run(_VMAPPED_SWEEP, timeout=600)
-    assert r.returncode == 0 and "DONE" in r.stdout, r.stderr[-2000:]
+    """The vmapped sweep finishes, and each sample's numbers are those of the same sample
+    solved alone (no vmap, no batched factorisation)."""
+    got = json.loads(_done(_run(_VMAPPED_SWEEP, timeout=600)))
+    assert got["density_diff"] == 0.0  # the sweep's draws are model.sample's
+    # measured: the same steps (37, 37, 35) and max |e_a| (2.4e-11 ... 3.7e-11 rad) within
+    # 1.3e-11 relative: round-off between batched and unbatched LAPACK, so a factor of ~80 is
+    # left; a step count may move by one where round-off tips an accept/reject
+    np.testing.assert_allclose(got["max_abs_e"], got["max_abs_e_alone"], rtol=1e-9, atol=0)
+    assert np.abs(np.subtract(got["steps"], got["steps_alone"])).max() <= 1, got
 
 
 def _lapack_calls(fn, *args) -> set[str]:
