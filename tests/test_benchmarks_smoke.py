@@ -88,6 +88,7 @@ def test_solvers_stiff_problems_rhs_and_jacobians():
         y = P.y0 * (1 + 0.1 * rng.standard_normal(P.y0.shape)) + 1e-3 * rng.random(P.y0.shape)
         f_np = P.numpy_rhs(0.0, y)
         f_jax = np.asarray(P.jax_rhs(0.0, jnp.asarray(y), jnp.asarray(P.p)))
+        # measured: these two agree bitwise; the bounds leave round-off room
         np.testing.assert_allclose(f_jax, f_np, rtol=1e-13, atol=1e-300, err_msg=P.name)
         J = P.numpy_jac(0.0, y)
         J_ad = np.asarray(jax.jacfwd(lambda z, P=P: P.jax_rhs(0.0, z, P.p))(jnp.asarray(y)))
@@ -98,7 +99,9 @@ def test_solvers_stiff_problems_rhs_and_jacobians():
             [(P.numpy_rhs(0.0, y + hi * e) - P.numpy_rhs(0.0, y - hi * e)) / (2 * hi)
              for hi, e in zip(h, np.eye(len(y)), strict=True)], axis=1,
         )  # fmt: skip
-        np.testing.assert_allclose(J, J_fd, rtol=1e-5, atol=1e-6 * scale, err_msg=P.name)
+        # measured: at most 0.25 % of this tolerance (8e-8 relative), the difference quotient's
+        # round-off (eps |f| / h): tightened 10x, leaving a factor of 40 for it
+        np.testing.assert_allclose(J, J_fd, rtol=1e-6, atol=1e-7 * scale, err_msg=P.name)
     assert P.error(P.y0[None], P.y0[None], 1e-6) == 0.0
 
 
@@ -171,4 +174,5 @@ def test_cvode_baseline_nominal_short():
     assert 1 <= r["njev"] <= r["nlu"] <= r["n_steps"], (r["njev"], r["nlu"])
     assert r["nfev_total"] >= r["nfev"] and 1 <= r["last_order"] <= 2
     assert r["n_err_test_fails"] >= 0 and r["last_step"] > 0
-    assert r["V_dev_rel"] < 1e-3, r["V_dev_rel"]  # max |V / (V0 e^{-t}) - 1|
+    # max |V / (V0 e^{-t}) - 1|; not measured on this machine (scikit-sundae not installed)
+    assert r["V_dev_rel"] < 1e-3, r["V_dev_rel"]

@@ -65,6 +65,8 @@ def test_convergence_order(solver, order, dts):
     for dt in dts:
         sol = _solve(solver, _cycle, _CYCLE_Y0, T, dt0=jnp.asarray(dt), max_steps=200)
         errs.append(float(jnp.max(jnp.abs(sol.ys[-1] - _cycle_exact(T)))))
+    # a slope bound must stay under 0.5 to tell order p from p ± 1 (measured |slope - p|:
+    # 0.03 Rodas5P, 0.18 Rodas4; local: 0.23, 0.006)
     assert abs(_slope(dts, errs) - order) < 0.3, errs
     # Embedded error estimate of a single step: local order = embedded order + 1.
     hs = np.array([0.04, 0.02, 0.01, 0.005])
@@ -102,11 +104,12 @@ def test_non_autonomous():
     dts = [0.1, 0.05, 0.025, 0.0125]
     errs = _forced_errors(Rodas5P(), dts)
     # Mildly stiff (h*lambda = -5 .. -0.6): some order reduction, but still ~order 5.
-    assert _slope(dts, errs) > 4.3, errs
-    assert errs[-1] < 1e-11
-    # Negative control: dropping the h*d_i*df/dt term gives an O(h^2) method.
+    assert _slope(dts, errs) > 4.3, errs  # measured 4.77
+    assert errs[-1] < 5e-12, errs  # measured 6.9e-13
+    # Negative control: dropping the h*d_i*df/dt term gives an O(h^2) method (measured error
+    # 9.6e-5, 1.4e8 times the right one's).
     bad = _forced_errors(_Rodas5PNoDt(), dts[-1:])
-    assert bad[-1] > 1e4 * errs[-1]
+    assert bad[-1] > 1e7 * errs[-1]
 
 
 def _rober(t, y, args):
@@ -138,13 +141,17 @@ def test_robertson_and_dense_output(solver):
                  ts=jnp.asarray(ts), args=_ROBER_ARGS)  # fmt: skip
     assert diffrax.is_successful(sol.result)
     ys = np.asarray(sol.ys)
-    # Final value: relative error within a band of the requested tolerance.
+    # Final value: relative error within a band of the requested tolerance (measured 0.65
+    # rtol for Rodas5P, 0.023 rtol for Rodas4).
     relerr = np.abs(ys[-1] - ref[-1]) / np.abs(ref[-1])
-    assert np.all(relerr < 100 * rtol), relerr
-    # Dense output at 24 log-spaced times (most fall strictly inside steps).
+    assert np.all(relerr < {Rodas5P: 5, Rodas4: 0.2}[type(solver)] * rtol), relerr
+    # Dense output at 24 log-spaced times (most fall strictly inside steps); measured 2.6
+    # (Rodas5P), 1.1 (Rodas4).
     err = np.abs(ys - ref) / (atol + rtol * np.abs(ref))
-    assert np.max(err) < 300, np.max(err)
-    np.testing.assert_allclose(ys.sum(axis=1), 1.0, rtol=0, atol=1e-12)
+    assert np.max(err) < 25, np.max(err)
+    # y1 + y2 + y3 = 1 is linear, kept by the method up to round-off (measured 5.3e-15): a
+    # factor of 20 left
+    np.testing.assert_allclose(ys.sum(axis=1), 1.0, rtol=0, atol=1e-13)
     st = rosenbrock_stats(solver, sol)
     assert int(st["steps"]) == int(sol.stats["num_steps"]) < 1000
     assert int(st["steps_accepted"]) + int(st["steps_rejected"]) == int(st["steps"])
@@ -235,8 +242,8 @@ def test_van_der_pol_stiff():
     sol = _solve(Rodas5P(), vdp, jnp.array([2.0, 0.0]), 2.0, rtol=rtol, atol=atol)
     assert diffrax.is_successful(sol.result)
     err = np.abs(np.asarray(sol.ys[-1]) - ref) / (atol + rtol * np.abs(ref))
-    assert np.max(err) < 100, err
-    assert int(sol.stats["num_steps"]) < 3000
+    assert np.max(err) < 5, err  # measured 0.77
+    assert int(sol.stats["num_steps"]) < 3000  # measured 2,090
 
 
 def test_hires():
@@ -263,7 +270,7 @@ def test_hires():
     sol = _solve(Rodas5P(), hires, y0, 321.8122, rtol=rtol, atol=atol)
     assert diffrax.is_successful(sol.result)
     relerr = np.abs(np.asarray(sol.ys[-1]) - ref) / ref
-    assert np.max(relerr) < 300 * rtol, relerr
+    assert np.max(relerr) < rtol, relerr  # measured 1.3e-10 (0.13 rtol)
 
 
 def test_dense_output_evaluate():
@@ -276,16 +283,17 @@ def test_dense_output_evaluate():
     )  # fmt: skip
     n_steps = int(sol.stats["num_accepted_steps"])
     # Steps of ~0.03: a linear (or wrong-coefficient) interpolant would be off by ~1e-4.
-    assert 20 < n_steps < 300
+    assert 20 < n_steps < 300  # measured 114
+    # measured 1.9e-9, 2.0e-9, 2.0e-9 (about 2 rtol) below
     exact = _cycle_exact(np.asarray(ts))
-    assert np.max(np.abs(np.asarray(sol.ys) - exact)) < 50 * rtol
+    assert np.max(np.abs(np.asarray(sol.ys) - exact)) < 10 * rtol
     tq = jnp.linspace(0.013, 3.99, 97)
     yq = jax.vmap(sol.evaluate)(tq)
-    assert np.max(np.abs(np.asarray(yq) - _cycle_exact(np.asarray(tq)))) < 50 * rtol
+    assert np.max(np.abs(np.asarray(yq) - _cycle_exact(np.asarray(tq)))) < 10 * rtol
     # Interpolant ends match the step values (continuity across steps).
     t_knots = np.asarray(sol.interpolation.ts)[1:n_steps]
     left = np.asarray(jax.vmap(lambda t: sol.evaluate(t, left=True))(t_knots))
-    assert np.max(np.abs(left - _cycle_exact(t_knots))) < 50 * rtol
+    assert np.max(np.abs(left - _cycle_exact(t_knots))) < 10 * rtol
 
 
 def test_pytree_state_and_vmap():
@@ -303,6 +311,7 @@ def test_pytree_state_and_vmap():
     ks = jnp.array([0.04, 0.03, 0.06])
     batched = jax.jit(jax.vmap(solve))(y0s, ks)
     solve_j = jax.jit(solve)
+    # measured: bitwise equal; the bound leaves round-off room (batched vs unbatched LAPACK)
     for i in range(3):
         yi = jax.tree_util.tree_map(lambda x, i=i: x[i], y0s)
         single = solve_j(yi, ks[i])
@@ -322,6 +331,10 @@ def test_gradient_vs_finite_differences():
     params = jnp.array([0.04, 3e7])
     y0 = jnp.array([1.0, 0.0, 0.0])
     g_p, g_y = jax.jit(jax.grad(loss, argnums=(0, 1)))(params, y0)
+    # measured against the central differences: 4.7e-9, 2.4e-8 (k1, k3), 1.2e-9 (y0). The
+    # bounds leave a factor: a difference quotient of adaptive solves at rtol 1e-11 carries
+    # noise up to ~1e-11 |loss| / (2h) (~1e-6 relative here) where the ± h solves take
+    # different steps, which round-off can decide.
     loss_j = jax.jit(loss)
     for i in range(2):
         h = 1e-4 * params[i]
@@ -351,6 +364,7 @@ def test_stage_solve_derivative_is_implicit():
 
     x, dx = jax.jvp(step_solve, (w, r), (dw, dr))
     x_ref, dx_ref = jax.jvp(reference, (w, r), (dw, dr))
+    # measured: all four comparisons bitwise equal (the same getrf/getrs); round-off room left
     np.testing.assert_allclose(x, x_ref, rtol=1e-13)
     np.testing.assert_allclose(dx, dx_ref, rtol=1e-12)
     gw, gr = jax.grad(lambda w, r: step_solve(w, r) @ dr, argnums=(0, 1))(w, r)
@@ -385,4 +399,5 @@ def test_singular_linear_system_is_reported():
     # With adaptive steps the bad step is rejected and the solve recovers.
     sol = _solve(Rodas5P(), f, jnp.array([1.0, 2.0]), 1.0, dt0=0.5, rtol=1e-6, atol=1e-9)
     assert diffrax.is_successful(sol.result)
-    np.testing.assert_allclose(sol.ys[-1], np.exp(lam) * np.array([1.0, 2.0]), rtol=1e-4)
+    # measured 1.6e-6 (the error of the growing solution at rtol 1e-6)
+    np.testing.assert_allclose(sol.ys[-1], np.exp(lam) * np.array([1.0, 2.0]), rtol=1.5e-5)
