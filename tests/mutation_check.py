@@ -194,11 +194,12 @@ def _check_import(copy: Path) -> None:
         raise RuntimeError(f"the copy imports pendax from {out}, not from {copy}")
 
 
-_FAILED = re.compile(r"^(FAILED|ERROR) (\S+)", re.M)
+_FAILED = re.compile(r"^(FAILED|ERROR) (\S+)(?: - (.*))?$", re.M)
 
 
 def _pytest(copy: Path, tests: tuple[str, ...]) -> tuple[int, str, float, str]:
-    """(return code, first failing test or '', seconds, output tail)."""
+    """(return code, first failing test and why (FAILED/ERROR, message) or '', seconds,
+    output tail)."""
     cmd = [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:xdist", "-p", "no:cacheprovider",
            "-o", "addopts=-rfE", *tests]  # fmt: skip
     t0 = time.perf_counter()
@@ -210,7 +211,11 @@ def _pytest(copy: Path, tests: tuple[str, ...]) -> tuple[int, str, float, str]:
         return -1, f"(timed out after {TIMEOUT_S} s)", time.perf_counter() - t0, out[-3000:]
     out = r.stdout + r.stderr
     m = _FAILED.search(out)
-    return r.returncode, m.group(2) if m else "", time.perf_counter() - t0, out[-3000:]
+    first = ""
+    if m:
+        why = (m.group(3) or "").replace("|", "/")
+        first = f"{m.group(2).removeprefix('tests/')} ({m.group(1)}: {why[:70]})"
+    return r.returncode, first, time.perf_counter() - t0, out[-3000:]
 
 
 def _apply(path: Path, m: Mutation) -> str:
@@ -267,7 +272,7 @@ def main(argv=None) -> int:
             killed = rc != 0
             survived += not killed
             tests = ", ".join(t.removeprefix("tests/") for t in m.tests)
-            first = first.removeprefix("tests/") if killed else "—"
+            first = first if killed else "—"
             rows.append(
                 (m.name, m.file, tests, "yes" if killed else "**no**", first, f"{secs:.0f} s")
             )

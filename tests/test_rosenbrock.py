@@ -204,12 +204,13 @@ def test_counting_vector_field_counts_by_hand():
 @pytest.mark.parametrize("adaptive", [False, True])
 def test_w_method_counters_against_a_host_count(adaptive):
     """ROS34PW2's counters (Jacobians kept in the solver state) against the host count: exact
-    with constant steps (init: f0, one Jacobian; per step 3 stages + f1; a refresh every
-    `max_jacobian_age` = 2 steps), bracketed by the `_max` counters when steps are rejected
-    (a rejected step's refresh is rolled back with its state)."""
+    with constant steps (init: f0, one Jacobian; per step 3 stages + f1; a Jacobian serves
+    `max_jacobian_age` = 2 steps, so 5 steps refresh at steps 3 and 5: a refresh one step late
+    would make it 1), bracketed by the `_max` counters when steps are rejected (a rejected
+    step's refresh is rolled back with its state)."""
     f, counts = counting_vector_field(_forced)
     solver = ROS34PW2(max_jacobian_age=2, linear_solver=counting_lu(counts))
-    kw = dict(rtol=1e-6, atol=1e-9) if adaptive else dict(dt0=jnp.asarray(0.25))
+    kw = dict(rtol=1e-6, atol=1e-9) if adaptive else dict(dt0=jnp.asarray(0.2))
     sol = _solve(solver, f, jnp.array([0.0]), 1.0, saveat_state=True, **kw)
     jax.effects_barrier()
     st = rosenbrock_stats(solver, sol)
@@ -219,8 +220,8 @@ def test_w_method_counters_against_a_host_count(adaptive):
     jac, jac_max = int(st["jacobian_evaluations"]), int(st["jacobian_evaluations_max"])
     rhs, rhs_max = int(st["rhs_evaluations"]), int(st["rhs_evaluations_max"])
     if not adaptive:
-        assert steps == 4 and counts["dy"] == jac == jac_max == 1 + 1
-        assert counts["f"] + counts["dt"] == rhs == rhs_max == 4 * 4 + 1 + 2
+        assert steps == 5 and counts["dy"] == jac == jac_max == 1 + 2, (counts, st)
+        assert counts["f"] + counts["dt"] == rhs == rhs_max == 4 * 5 + 1 + 3, (counts, st)
     else:
         assert int(sol.stats["num_rejected_steps"]) > 0
         assert jac <= counts["dy"] <= jac_max, (counts, st)
