@@ -182,6 +182,7 @@ def _env(copy: Path) -> dict:
     for k in ("PENDAX_SUITE_CACHE", "PENDAX_CACHE_DIR", "JAX_COMPILATION_CACHE_DIR"):
         env.pop(k, None)  # the suite makes a fresh compilation cache per session
     env.setdefault("MPLBACKEND", "Agg")
+    env["COLUMNS"] = "240"  # the short test summary keeps more of the failure message
     return env
 
 
