@@ -240,6 +240,7 @@ def main(argv=None) -> int:
     if not muts:
         ap.error("no mutation matches --only")
     signal.signal(signal.SIGTERM, _on_sigterm)
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # also where started ignoring it
     tmp = Path(tempfile.mkdtemp(prefix="pendax-mutation-"))
     rows, survived, restore = [], 0, None
     try:
