@@ -238,6 +238,11 @@ def make_problem(
         raise ValueError(
             f"uncertainty: must be an UncertaintyModel, got {type(uncertainty).__name__}."
         )
+    if uncertainty is not None and uncertainty.draws_start:
+        raise ValueError(
+            "uncertainty: robust tuning draws the actual pendulums' parameters, each started on "
+            "the nominal start; a drawn start (theta0, thetadot0) is for sweeps."
+        )
     if uncertainty is not None and not (uncertain and samples > 0):
         raise ValueError(
             "uncertainty: draws the actual pendulums of robust tuning, so it needs "

@@ -17,13 +17,26 @@ the local devices, every device running the same compiled `vmap` program, and ac
 with `jax.distributed`.
 
 **Streaming.** Each finished chunk goes to a `sink` as a `SweepChunk` and the engine keeps
-nothing of it, so memory is bounded by the chunk whatever the sample count; `SweepStats` holds
-the running reductions the summary and the histograms need. Without a sink the chunks are
-collected into a `SweepResult` (per-sample arrays in memory).
+nothing of it, so memory is bounded by the chunk whatever the sample count; `SweepStats`
+(`pendax._sweep_stats`) holds the running reductions the summary, the histograms and the
+envelopes over time need. Without a sink the chunks are collected into a `SweepResult`
+(per-sample arrays in memory).
+
+**Faults.** With a `checkpoint`, the running `SweepStats` is handed over after every chunk;
+`resume=` continues from it, after its samples, and ends with the uninterrupted sweep's
+numbers, because a sample's result never depends on the chunking. A peer process that dies
+under `jax.distributed` ends the survivors' all-gather with a `RuntimeError`, never a hang.
+
+**Uncertain start** (Remark 5): a model with `theta0`/`thetadot0` fields starts each actual
+system off the nominal one, at $e_a(0) \ne 0$; the Eq. (45) bounds then hold only
+asymptotically, so `within_bounds` asks that they hold from some step before $t_1$ on
+(`bounds_time`: the first accepted step after the last one at which a bound is exceeded),
+not throughout.
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import time
@@ -56,20 +69,24 @@ from ._distributed import (
 )
 from ._pendulum import Pendulum
 from ._simulate import _check_controller, _check_tolerances, _state_vector
+from ._sweep_stats import (
+    FAILED_KEPT,
+    HISTOGRAMS,
+    MAXIMA,
+    QUANTILES,
+    LogEnvelope,
+    LogHistogram,
+    SweepChunk,
+    SweepResult,
+    SweepStats,
+)
 from ._uncertainty import UncertaintyModel
 
 __all__ = [
+    "ENVELOPE_POINTS", "FAILED_KEPT", "HISTOGRAMS", "MAXIMA", "QUANTILES", "LogEnvelope",
     "LogHistogram", "SweepChunk", "SweepResult", "SweepStats", "solve_nominal_dense", "sweep",
     "sweep_pendulums",
 ]  # fmt: skip
-
-FAILED_KEPT = 50
-"""How many failed samples (the first) a summary lists with their parameters."""
-QUANTILES = (0.5, 0.9, 0.99, 1.0)
-HISTOGRAMS = ("max_abs_e", "max_abs_edot", "beta_required")
-"""The stats a `SweepStats` histograms (over the successful samples)."""
-MAXIMA = ("max_norm_s", "beta_required", "peak_abs_Qu")
-"""The stats whose maximum over the successful samples a summary reports."""
 
 
 def solve_nominal_dense(
@@ -95,6 +112,10 @@ def _nominal_dense(loop, theta0, t1, rtol, atol, max_steps):
     )  # fmt: skip
 
 
+ENVELOPE_POINTS = 201
+"""The times of a sweep's envelope grid (`numpy.linspace(0, t1, ENVELOPE_POINTS)`)."""
+
+
 @dataclasses.dataclass(frozen=True)
 class _TrackOne:
     """One sample's tracking-error solve and its per-sample statistics (hashable: the compiled
@@ -104,271 +125,37 @@ class _TrackOne:
     rtol: float
     atol: float
     max_steps: int
+    envelope_points: int = ENVELOPE_POINTS
 
-    def __call__(self, shared, p_actual):
+    def __call__(self, shared, item):
         nominal, p, controller, smc, theta_f = shared
+        p_actual, e0, edot0 = item
         loop = TrackingErrorLoop(nominal, p, p_actual, controller, smc)
-        z = jnp.zeros_like(p.m)
-        saveat = diffrax.SaveAt(
-            subs=[diffrax.SubSaveAt(steps=True, fn=loop.observe), diffrax.SubSaveAt(t1=True)]
-        )
-        sol = solve_loop(loop, (z, z), self.t1, saveat=saveat, rtol=self.rtol, atol=self.atol,
-                         dt0=ERROR_DT0, max_steps=self.max_steps)  # fmt: skip
-        filled = jnp.isfinite(sol.ts[0])[:, None]
-        per = jnp.max(jnp.where(filled, sol.ys[0], -jnp.inf), axis=0)
+        grid = jnp.linspace(0.0, self.t1, self.envelope_points)
+        saveat = diffrax.SaveAt(subs=[
+            diffrax.SubSaveAt(steps=True, fn=loop.observe), diffrax.SubSaveAt(t1=True),
+            diffrax.SubSaveAt(ts=grid, fn=loop.observe),
+        ])  # fmt: skip
+        sol = solve_loop(loop, (e0, edot0), self.t1, saveat=saveat, rtol=self.rtol,
+                         atol=self.atol, dt0=ERROR_DT0, max_steps=self.max_steps)  # fmt: skip
+        ts, at_steps = sol.ts[0], sol.ys[0]
+        filled = jnp.isfinite(ts)
+        per = jnp.max(jnp.where(filled[:, None], at_steps, -jnp.inf), axis=0)
         theta_T = sol.ys[1][0][-1] + nominal.ys[0][-1]
         out = {k: per[i] for i, k in enumerate(TRACKING_STATS)}
         out["final_error"] = jnp.max(jnp.abs(theta_T - theta_f))
         out["success"] = sol.result == diffrax.RESULTS.successful
         out["steps"] = sol.stats["num_steps"]
+        # from which accepted step on the Eq. (45) bounds hold (NaN exceeds): 0 if at every one
+        inside = (at_steps[:, 0] <= smc.bound_e) & (at_steps[:, 1] <= smc.bound_edot)
+        last = jnp.max(jnp.where(filled & ~inside, jnp.arange(len(ts)), -1))
+        after = jnp.minimum(last + 1, jnp.sum(filled) - 1)
+        out["bounds_time"] = jnp.where(last < 0, 0.0, ts[jnp.maximum(after, 0)])
+        out["on_nominal"] = jnp.all(e0 == 0) & jnp.all(edot0 == 0)
+        env = sol.ys[2]
+        for i, k in ((0, "abs_e"), (1, "abs_edot"), (4, "beta_required")):
+            out[f"series_{k}"] = env[:, i]
         return out
-
-
-class LogHistogram:
-    """Counts of values on a fixed log grid, `PER_DECADE` bins per decade over [1e-300, 1e300]
-    (values beyond clamp to the end bins, NaN counts as +inf), with the exact min and max:
-    accumulated chunk by chunk (`add`), the same whatever the chunking."""
-
-    PER_DECADE = 100
-    LOW, HIGH = -300, 300
-
-    def __init__(self):
-        self.counts = np.zeros((self.HIGH - self.LOW) * self.PER_DECADE, np.int64)
-        self.min, self.max = math.inf, -math.inf
-
-    def _bin(self, x):
-        e = np.log10(np.clip(x, 10.0**self.LOW, 10.0**self.HIGH))
-        return np.minimum(((e - self.LOW) * self.PER_DECADE).astype(np.int64), len(self.counts) - 1)
-
-    def edge(self, k):
-        """The lower edge of grid bin `k`."""
-        return 10.0 ** (self.LOW + np.asarray(k) / self.PER_DECADE)
-
-    def add(self, x) -> None:
-        x = np.asarray(x, np.float64)
-        if x.size:
-            x = np.where(np.isnan(x), np.inf, x)
-            np.add.at(self.counts, self._bin(x), 1)
-            self.min, self.max = min(self.min, float(x.min())), max(self.max, float(x.max()))
-
-    @property
-    def count(self) -> int:
-        return int(self.counts.sum())
-
-    def _value(self, rank: int) -> float:
-        """The upper edge of the bin holding the value of `rank` (from 0), capped at the max."""
-        k = int(np.searchsorted(np.cumsum(self.counts), rank + 1))
-        return min(float(self.edge(k + 1)), self.max)
-
-    def quantile(self, q: float) -> float:
-        """NumPy's (linear) quantile with each value replaced by the upper edge of its bin: at or
-        above the exact quantile by at most one bin (2.3 %); q = 1 gives the exact max."""
-        h = (self.count - 1) * q
-        lo, hi = self._value(math.floor(h)), self._value(math.ceil(h))
-        return lo + (h - math.floor(h)) * (hi - lo)
-
-    def coarse(self, lo: float, hi: float, bins: int = 39) -> tuple[np.ndarray, np.ndarray]:
-        """`(edges, counts)` over [lo, hi] in at most `bins` bins, each a run of whole grid bins
-        (exact counts of what falls in them)."""
-        a, b = int(self._bin(lo)), int(self._bin(hi)) + 1
-        starts = np.arange(a, b, max(1, math.ceil((b - a) / bins)))
-        return self.edge(np.append(starts, b)), np.add.reduceat(self.counts[a:b], starts - a)
-
-
-@dataclasses.dataclass(frozen=True)
-class SweepChunk:
-    """One chunk's results, handed to a sweep's `sink` as the chunk finishes: samples `start`,
-    `start + 1`, ... (`indices`), `params[name]` `(len, ...)` and `stats[name]` `(len,)` as in
-    `SweepResult`."""
-
-    start: int
-    params: dict
-    stats: dict
-
-    def __len__(self) -> int:
-        return len(self.stats["success"])
-
-    @property
-    def indices(self) -> np.ndarray:
-        return np.arange(self.start, self.start + len(self))
-
-    def records(self) -> np.ndarray:
-        """One record per sample (a structured array): fields `param_<name>`, then the stats;
-        the rows of `pendax sweep`'s `samples.npy`."""
-        cols = {**{f"param_{k}": v for k, v in self.params.items()}, **self.stats}
-        rec = np.empty(len(self), [(k, v.dtype, v.shape[1:]) for k, v in cols.items()])
-        for k, v in cols.items():
-            rec[k] = v
-        return rec
-
-    def sample(self, i: int) -> dict:
-        """Sample `i` of the chunk (from 0): its global index and parameters (JSON-ready)."""
-        return {"index": self.start + int(i), **{k: v[i].tolist() for k, v in self.params.items()}}
-
-
-@dataclasses.dataclass
-class SweepStats:
-    """Running reductions of a sweep, updated chunk by chunk (`add`): everything `summary()` and
-    `pendax.plots.plot_sweep` need, with no per-sample array (what a streamed sweep returns).
-    Counts, maxima, the first `FAILED_KEPT` failures and the worst (successful) sample are
-    exact; quantiles come from the `LogHistogram`s of `HISTOGRAMS`. A failed sample counts as
-    out of bounds and is never the worst sample (`worst_sample` is None if none succeeded)."""
-
-    bound_e: float
-    bound_edot: float
-    beta: float
-    eps: float
-    wall_time_s: float = 0.0
-    devices: int = 0
-    processes: int = 0
-    lanes: int = 0
-    first_round_s: float = 0.0
-    first_round_samples: int = 0
-    samples: int = 0
-    succeeded: int = 0
-    within_bounds: int = 0
-    beta_guaranteed: int = 0
-    failed_samples: list = dataclasses.field(default_factory=list)
-    maxima: dict = dataclasses.field(default_factory=dict)
-    worst_sample: dict | None = None
-    worst_score: float = -math.inf
-    histograms: dict = dataclasses.field(
-        default_factory=lambda: {k: LogHistogram() for k in HISTOGRAMS}
-    )
-
-    @classmethod
-    def of(cls, result: SweepResult) -> SweepStats:
-        """The reductions of an in-memory result (its arrays taken as one chunk)."""
-        r = result
-        stats = cls(r.bound_e, r.bound_edot, r.beta, r.eps, r.wall_time_s, r.devices, r.processes,
-                    r.lanes, r.first_round_s, r.first_round_samples)  # fmt: skip
-        stats.add(SweepChunk(0, r.params, r.stats))
-        return stats
-
-    def add(self, chunk: SweepChunk) -> None:
-        st = chunk.stats
-        ok = st["success"]
-        self.samples += len(chunk)
-        self.succeeded += int(ok.sum())
-        self.within_bounds += int(st["within_bounds"].sum())  # False for a failed sample
-        self.beta_guaranteed += int(((st["beta_required"] <= self.beta) & ok).sum())
-        room = FAILED_KEPT - len(self.failed_samples)
-        self.failed_samples += [chunk.sample(i) for i in np.flatnonzero(~ok)[:room]]
-        if ok.any():
-            for k in MAXIMA:
-                self.maxima[k] = max(self.maxima.get(k, -math.inf), float(np.max(st[k][ok])))
-        for k, h in self.histograms.items():
-            h.add(st[k][ok])
-        # the worst sample: the first successful one of the largest
-        # max(|e_a|/bound_e, |edot_a|/bound_edot) (NaN as +inf); failures are listed apart
-        score = np.maximum(st["max_abs_e"] / self.bound_e, st["max_abs_edot"] / self.bound_edot)
-        score = np.where(ok, np.where(np.isnan(score), np.inf, score), -np.inf)
-        w = int(np.argmax(score))
-        if ok[w] and score[w] > self.worst_score:
-            self.worst_score = float(score[w])
-            self.worst_sample = {**chunk.sample(w), **{k: v[w].item() for k, v in st.items()}}
-
-    @property
-    def within_bounds_fraction(self) -> float:
-        return self.within_bounds / self.samples
-
-    def histogram(self, key: str) -> LogHistogram:
-        """The histogram of stat `key` (one of `HISTOGRAMS`) over the successful samples."""
-        return self.histograms[key]
-
-    def summary(self) -> dict:
-        """The numbers a user reads at a glance (JSON-serialisable); the quantiles of max |e_a|
-        and max |ė_a| are `LogHistogram.quantile`s (key `quantiles` says so)."""
-        n, wall = self.samples, self.wall_time_s
-
-        def quant(key):
-            h = self.histograms[key]
-            return {f"q{int(q * 100)}": h.quantile(q) for q in QUANTILES} if h.count else {}
-
-        return {
-            "samples": n,
-            "succeeded": self.succeeded,
-            "failed": n - self.succeeded,
-            "failed_samples": list(self.failed_samples),
-            "within_bounds_fraction": self.within_bounds_fraction,
-            "bound_e": self.bound_e,
-            "bound_edot": self.bound_edot,
-            "max_abs_e_quantiles": quant("max_abs_e"),
-            "max_abs_edot_quantiles": quant("max_abs_edot"),
-            "quantiles": f"from log bins ({LogHistogram.PER_DECADE} per decade): at most 2.3 % "
-            "above the exact value; q100 exact",
-            "max_norm_s_max": self.maxima.get("max_norm_s"),
-            "worst_sample": self.worst_sample,
-            "beta": self.beta,
-            "beta_required_max": self.maxima.get("beta_required"),
-            "beta_guaranteed_fraction": self.beta_guaranteed / n,
-            "peak_abs_Qu_max": self.maxima.get("peak_abs_Qu"),
-            "wall_time_s": wall,
-            "samples_per_second": n / wall if wall > 0 else None,
-            "first_round_s": self.first_round_s,
-            "steady_samples_per_second": (
-                (n - self.first_round_samples) / (wall - self.first_round_s)
-                if n > self.first_round_samples and wall > self.first_round_s
-                else None
-            ),
-            "devices": self.devices,
-            "processes": self.processes,
-            "lanes": self.lanes,
-        }
-
-
-@dataclasses.dataclass(frozen=True)
-class SweepResult:
-    """Per-sample results of a sweep (NumPy arrays of length `samples`) and what produced them.
-
-    `params[name]` `(samples, n)`: the sampled parameters; `stats[name]` `(samples,)`:
-    `success`, `max_abs_e`, `max_abs_edot`, `within_bounds`, `max_norm_s`, `beta_required`,
-    `peak_abs_Qu`, `final_error`, `steps`. `within_bounds` is False for a failed sample (its
-    maxima cover only the steps it took).
-    """
-
-    params: dict
-    stats: dict
-    bound_e: float
-    bound_edot: float
-    beta: float
-    eps: float
-    wall_time_s: float
-    devices: int
-    processes: int
-    lanes: int = 0
-    first_round_s: float = 0.0
-    first_round_samples: int = 0
-
-    @property
-    def samples(self) -> int:
-        return len(self.stats["success"])
-
-    @property
-    def succeeded(self) -> int:
-        return int(self.stats["success"].sum())
-
-    @property
-    def within_bounds_fraction(self) -> float:
-        return float(np.mean(self.stats["within_bounds"]))
-
-    def histogram(self, key: str) -> LogHistogram:
-        """The `LogHistogram` of stat `key` over the successful samples."""
-        h = LogHistogram()
-        h.add(self.stats[key][self.stats["success"]])
-        return h
-
-    def summary(self) -> dict:
-        """`SweepStats.summary()` of these arrays, with exact quantiles."""
-        s = SweepStats.of(self).summary()
-        ok = self.stats["success"]
-        for key in ("max_abs_e", "max_abs_edot"):
-            x = self.stats[key][ok]
-            s[f"{key}_quantiles"] = (
-                {f"q{int(q * 100)}": float(np.quantile(x, q)) for q in QUANTILES} if len(x) else {}
-            )
-        s["quantiles"] = "exact"
-        return s
 
 
 def sweep(
@@ -382,7 +169,9 @@ def sweep(
     **kwargs,
 ) -> SweepResult | SweepStats:
     """Simulate `samples` actual pendulums drawn from `model` (seeded by `seed`) against the
-    nominal system `p` under `controller` + `smc`, all starting at rest at `theta0`.
+    nominal system `p` under `controller` + `smc`. The nominal system starts at rest at
+    `theta0`; each actual one there too, unless `model` draws its start (`theta0`,
+    `thetadot0` fields: Remark 5, where the Eq. (45) bounds hold asymptotically).
 
     Sample `i` is drawn from `fold_in(PRNGKey(seed), i)`, so it is the same whatever the sample
     count, chunking, device or process count; each chunk draws its own samples. Keyword
@@ -417,6 +206,9 @@ def sweep_pendulums(
     progress: bool = False,
     callback: Callable[[int, int, float], None] | None = None,
     sink: Callable[[SweepChunk], None] | None = None,
+    checkpoint: Callable[[SweepStats], None] | None = None,
+    resume: SweepStats | None = None,
+    envelope_points: int = ENVELOPE_POINTS,
 ) -> SweepResult | SweepStats:
     """Simulate the batch `actuals` (a `Pendulum` whose arrays have a leading sample axis)
     against the nominal system; the engine behind `sweep`.
@@ -432,11 +224,18 @@ def sweep_pendulums(
     chunks is all-gathered. Failures (`throw=False` per sample) are counted and reported with
     their parameters. `callback(done, total, elapsed_s)` follows this process's samples: after
     each of its chunks, `done` of its `total` samples (padding apart) are finished.
+    `params["theta0"]`, `params["thetadot0"]` `(samples, n)`, where given, are the actual
+    systems' starts (default the nominal one).
 
     Without `sink`, returns a `SweepResult` (per-sample arrays in memory). With it,
     `sink(SweepChunk)` receives every chunk in sample order as it finishes (on every process)
     and the engine keeps none, so memory is bounded by the chunk whatever the sample count;
-    returns the `SweepStats`.
+    returns the `SweepStats`. `checkpoint(stats)` then receives the running `SweepStats` after
+    each chunk's `sink`; `resume=` such a checkpoint continues the sweep after its samples (into
+    a copy of it), so a killed sweep loses nothing: the result is the uninterrupted one.
+
+    Every sample also records the `ENVELOPES` at `envelope_points` equally spaced times of
+    [0, t1] (`SweepChunk.series`), reduced to bands over time (`SweepStats.envelope`).
 
     `rtol`/`atol` apply to the error state (atol 1e-14 resolves errors of ~1e-10); the nominal
     solve uses `nominal_rtol`/`nominal_atol`, tight because the error dynamics are driven by its
@@ -456,13 +255,20 @@ def sweep_pendulums(
     return _run(p, controller, smc, theta0, samples, draw, t1=t1, rtol=rtol, atol=atol,
                 nominal_rtol=nominal_rtol, nominal_atol=nominal_atol, chunk_size=chunk_size,
                 max_steps=max_steps, devices=devices, progress=progress, callback=callback,
-                sink=sink)  # fmt: skip
+                sink=sink, checkpoint=checkpoint, resume=resume,
+                envelope_points=envelope_points)  # fmt: skip
 
 
-def _run(p, controller, smc, theta0, samples, draw, sink=None, **kwargs):
+def _run(p, controller, smc, theta0, samples, draw, sink=None, checkpoint=None, resume=None,
+         **kwargs):  # fmt: skip
     """`_sweep` into `sink` and its `SweepStats`, or, without a sink, into a `SweepResult`."""
     if sink is not None and not callable(sink):
         raise ValueError(f"sink: must be callable (it receives each SweepChunk), got {sink!r}.")
+    if checkpoint is not None and not callable(checkpoint):
+        raise ValueError(f"checkpoint: must be callable (it receives the SweepStats), got "
+                         f"{checkpoint!r}.")  # fmt: skip
+    if (checkpoint is not None or resume is not None) and sink is None:
+        raise ValueError("checkpoint, resume: need a sink (a streamed sweep).")
     if not isinstance(smc, SlidingModeController):
         raise ValueError(
             f"smc: must be a SlidingModeController (the add-on of Sect. 4 that each actual "
@@ -478,17 +284,44 @@ def _run(p, controller, smc, theta0, samples, draw, sink=None, **kwargs):
                             for k in getattr(parts[0], name)}  # fmt: skip
         return SweepResult(cat("params"), cat("stats"), **bounds, wall_time_s=wall, devices=nd,
                            processes=jax.process_count(), lanes=lanes, first_round_s=first[0],
-                           first_round_samples=first[1])  # fmt: skip
-    stats = SweepStats(**bounds, processes=jax.process_count())
+                           first_round_samples=first[1], series=cat("series"),
+                           times=parts[0].times)  # fmt: skip
+    if resume is None:
+        stats = SweepStats(**bounds, processes=jax.process_count(), total=samples)
+    else:
+        stats = _resumed(resume, bounds, samples)
+        if stats.samples == samples:
+            return stats
+    done, wall0 = stats.samples, stats.wall_time_s
 
     def both(chunk):
         stats.add(chunk)
         sink(chunk)
+        if checkpoint is not None:
+            checkpoint(stats)
 
-    wall, nd, lanes, first = _sweep(p, controller, smc, theta0, samples, draw, both, **kwargs)
-    stats.wall_time_s, stats.devices, stats.lanes = wall, nd, lanes
-    stats.first_round_s, stats.first_round_samples = first
+    wall, nd, lanes, first = _sweep(p, controller, smc, theta0, samples, draw, both, start=done,
+                                    **kwargs)  # fmt: skip
+    stats.wall_time_s, stats.devices, stats.lanes = wall0 + wall, nd, lanes
+    stats.processes = jax.process_count()
+    if not done:
+        stats.first_round_s, stats.first_round_samples = first
     return stats
+
+
+def _resumed(resume, bounds: dict, samples: int) -> SweepStats:
+    """A copy of the checkpoint `resume`, checked against this sweep."""
+    if not isinstance(resume, SweepStats):
+        raise ValueError(
+            f"resume: must be a SweepStats (a checkpoint), got {type(resume).__name__}."
+        )
+    if resume.total != samples:
+        raise ValueError(f"resume: the checkpoint is of a sweep of {resume.total} samples, this "
+                         f"one has {samples}.")  # fmt: skip
+    theirs = {k: getattr(resume, k) for k in bounds}
+    if theirs != bounds:
+        raise ValueError(f"resume: the checkpoint's add-on {theirs} is not this sweep's {bounds}.")
+    return copy.deepcopy(resume)
 
 
 def _sweep(
@@ -496,13 +329,18 @@ def _sweep(
     rtol: float = 1e-7, atol: float = 1e-14, nominal_rtol: float = 1e-10,
     nominal_atol: float = 1e-12, chunk_size: int | None = None, max_steps: int = 20_000,
     devices: list | None = None, progress: bool = False, callback: Callable | None = None,
+    start: int = 0, envelope_points: int = ENVELOPE_POINTS,
 ) -> tuple[float, int, int, tuple[float, int]]:  # fmt: skip
     """The engine of `sweep` and `sweep_pendulums`: `draw(indices) -> (values, actuals)` gives
-    the samples of one chunk, `sink(SweepChunk)` takes its results; returns the wall time, the
-    device count, the lane count and (time, samples) at the end of the first round of chunks
-    (the nominal solve and the compilation are in that time)."""
+    the samples, `sink(SweepChunk)` takes the results of the samples `start`, `start + 1`, ...
+    chunk by chunk; returns the wall time, the device count, the lane count and (time, samples)
+    at the end of the first round of chunks (the nominal solve and the compilation are in that
+    time)."""
+    if not (isinstance(envelope_points, int | np.integer) and envelope_points >= 2):
+        raise ValueError(f"envelope_points: must be an integer >= 2, got {envelope_points!r}.")
     devices = list(jax.local_devices() if devices is None else devices)
-    per, nd, n_chunks = sweep_plan(samples, chunk_size, len(devices))
+    todo = samples - start
+    per, nd, n_chunks = sweep_plan(todo, chunk_size, len(devices))
     _check_tolerances(rtol, atol, t1)
     devices = devices[:nd]
     chunk = per * nd
@@ -514,16 +352,21 @@ def _sweep(
     nominal = solve_nominal_dense(p, controller, theta0, t1, nominal_rtol, nominal_atol)
     mine = process_chunks(n_chunks)
     pcount = jax.process_count()
-    run = device_map(_TrackOne(float(t1), float(rtol), float(atol), int(max_steps)), tuple(devices))
+    one = _TrackOne(float(t1), float(rtol), float(atol), int(max_steps), int(envelope_points))
+    run = device_map(one, tuple(devices))
     shared = (nominal, p, controller, smc, theta_f)
+    times = np.linspace(0.0, float(t1), int(envelope_points))
 
     def compute(c):
-        values, sub = draw(chunk_indices(c, chunk, samples))
-        out = run(shared, sub)
+        values, sub = draw(start + chunk_indices(c, chunk, todo))
+        e0, edot0 = (jnp.asarray(values[k], jnp.float64) - x if k in values
+                     else jnp.zeros((chunk, p.n), jnp.float64)
+                     for k, x in (("theta0", theta0), ("thetadot0", 0.0)))  # fmt: skip
+        out = run(shared, (sub, e0, edot0))
         out.update({f"param_{k}": v for k, v in values.items()})
         return jax.tree_util.tree_map(np.asarray, out)
 
-    sizes = [chunk_fill(c, chunk, samples) for c in mine]  # this process's samples a chunk
+    sizes = [chunk_fill(c, chunk, todo) for c in mine]  # this process's samples a chunk
     total = sum(sizes)
     bar = None
     if progress:
@@ -539,30 +382,39 @@ def _sweep(
             bar.set_postfix(samples_per_s=f"{done / el:.2f}")
         if r < len(mine) and callback is not None:
             callback(done, total, el)
-        got = gather_chunks({k: v[None] for k, v in out.items()}, pcount)  # (pcount, chunk)
+        try:
+            got = gather_chunks({k: v[None] for k, v in out.items()}, pcount)  # (pcount, chunk)
+        except Exception as err:  # the all-gather's transport failing: a peer is gone
+            line = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+            raise RuntimeError(
+                f"sweep: another process of the sweep stopped or cannot be reached ({line}); "
+                f"the first {start + r * pcount * chunk} samples are complete. Restart every "
+                "process and resume (pendax sweep --resume)."
+            ) from None
         for q, c in enumerate(range(r * pcount, min((r + 1) * pcount, n_chunks))):
-            sink(_chunk(c, chunk, samples, {k: v[q] for k, v in got.items()}, smc))
+            sink(_chunk(c, chunk, todo, start, {k: v[q] for k, v in got.items()}, times))
         if r == 0:
             first = (
                 time.perf_counter() - t_start,
-                sum(chunk_fill(c, chunk, samples) for c in range(min(pcount, n_chunks))),
+                sum(chunk_fill(c, chunk, todo) for c in range(min(pcount, n_chunks))),
             )
     if bar is not None:
         bar.close()
     return time.perf_counter() - t_start, nd, LANES, first
 
 
-def _chunk(c: int, chunk: int, samples: int, out: dict, smc) -> SweepChunk:
-    """The `SweepChunk` of chunk `c` from its raw results `out` (`chunk` samples, the
-    padding dropped)."""
-    size = chunk_fill(c, chunk, samples)
+def _chunk(c: int, chunk: int, todo: int, start: int, out: dict, times) -> SweepChunk:
+    """The `SweepChunk` of chunk `c` (of size `chunk`, over the `todo` samples from `start`)
+    from its raw results `out`, the padding dropped."""
+    size = chunk_fill(c, chunk, todo)
     params = {k[len("param_") :]: v[:size] for k, v in out.items() if k.startswith("param_")}
-    stats = {k: v[:size] for k, v in out.items() if not k.startswith("param_")}
-    stats["success"] = stats["success"].astype(bool)
-    # a failed sample's maxima cover only the steps it took: never within bounds
-    stats["within_bounds"] = (
-        stats["success"]
-        & (stats["max_abs_e"] <= float(smc.bound_e))
-        & (stats["max_abs_edot"] <= float(smc.bound_edot))
-    )
-    return SweepChunk(c * chunk, params, stats)
+    series = {k[len("series_") :]: v[:size] for k, v in out.items() if k.startswith("series_")}
+    stats = {k: v[:size] for k, v in out.items() if not k.startswith(("param_", "series_"))}
+    stats["success"] = ok = stats["success"].astype(bool)
+    # started on the nominal state, the Eq. (45) bounds hold throughout; off it (Remark 5)
+    # asymptotically: from some step before t1 on. Never for a failed sample (its maxima
+    # cover only the steps it took).
+    on_nominal = stats.pop("on_nominal").astype(bool)
+    held = np.where(on_nominal, stats["bounds_time"] == 0, stats["bounds_time"] < times[-1])
+    stats["within_bounds"] = ok & held
+    return SweepChunk(start + c * chunk, params, stats, series, times)

@@ -34,7 +34,9 @@ __all__ = [
     "sample_actual_pendulums",
 ]
 
-_FIELDS = ("density", "m", "J", "l", "b", "psi", "c_hat", "d_hat")
+_STATE = ("theta0", "thetadot0")
+"""The fields of the actual system's start (Remark 5), in rad and rad/s per body."""
+_FIELDS = ("density", "m", "J", "l", "b", "psi", "c_hat", "d_hat", *_STATE)
 _POSITIVE = ("density", "m", "J", "l", "b")
 _NONNEGATIVE = ("c_hat", "d_hat")
 
@@ -90,8 +92,10 @@ class UncertaintyModel(eqx.Module):
 
     `dists` maps a parameter name to a `Uniform` or `Normal` drawn per body: `"density"`
     (scales `m` and `J` from `reference_density`, as in Sect. 4.2), or any `Pendulum` field
-    `"m"`, `"J"`, `"l"`, `"b"`, `"psi"`, `"c_hat"`, `"d_hat"` (absolute values). Parameters not
-    named keep their nominal values. Every draw must be a valid `Pendulum`, so the bounds are
+    `"m"`, `"J"`, `"l"`, `"b"`, `"psi"`, `"c_hat"`, `"d_hat"` (absolute values), or the actual
+    system's start `"theta0"`, `"thetadot0"` (absolute, rad and rad/s; Remark 5: sweeps start
+    each actual system there, off the nominal start). Parameters not named keep their nominal
+    values. Every draw must be a valid `Pendulum`, so the bounds are
     checked at construction, never clipped: a positive parameter (density, m, J, l, b) needs a
     positive lower bound — a `Normal` for one needs `low=` (its default is -inf) — and
     damping a non-negative one.
@@ -120,7 +124,8 @@ class UncertaintyModel(eqx.Module):
 
     def sample(self, key: Array, p: Pendulum, num: int) -> tuple[dict, Pendulum]:
         """`num` actual pendulums around `p`: `(values, batched_pendulum)`, `values[name]`
-        of shape `(num, n)`. Sample `i` depends only on `(key, i)`, not on `num`."""
+        of shape `(num, n)` (a drawn start is in `values` alone). Sample `i` depends only on
+        `(key, i)`, not on `num`."""
         if not (isinstance(num, int | np.integer) and num > 0):
             raise ValueError(f"samples: must be a positive integer, got {num!r}.")
         return self.sample_at(key, p, np.arange(num))
@@ -140,6 +145,18 @@ class UncertaintyModel(eqx.Module):
                         f"dists[{nm!r}]: its {field} has shape {shape}; the pendulum has "
                         f"n = {p.n} bodies (use a scalar or shape ({p.n},))."
                     )
+
+    @property
+    def draws_start(self) -> bool:
+        """Whether the model draws the actual system's start (`theta0`, `thetadot0`)."""
+        return any(k in self.dists for k in _STATE)
+
+    def start(self, values: dict, theta0: ArrayLike, thetadot0: ArrayLike = 0.0):
+        """The actual start `(theta_a0, thetadot_a0)` of one sample's `values`: the drawn
+        fields, the nominal `theta0`, `thetadot0` (default at rest) for the others."""
+        pick = lambda k, x: jnp.broadcast_to(jnp.asarray(values.get(k, x), jnp.float64),
+                                             jnp.shape(theta0))  # fmt: skip
+        return pick("theta0", theta0), pick("thetadot0", thetadot0)
 
     def actual(self, p: Pendulum, values: dict) -> Pendulum:
         """The actual pendulum with the parameter values `values` (per-body, by name, as
@@ -177,6 +194,11 @@ class UncertaintyModel(eqx.Module):
         body at its upper bounds, and the two alternating patterns (low-high-low..., and its
         mirror), as `(values, batched_pendulum)` like `sample`. Needs finite bounds."""
         self._check_bodies(p)
+        if self.draws_start:
+            raise ValueError(
+                "dists: corners span the pendulum's parameters; a drawn start (theta0, "
+                "thetadot0) is for sweeps and simulate_uncertain(theta_a0=...), not here."
+            )
         signs = np.stack([np.ones(p.n), -np.ones(p.n), (-1.0) ** np.arange(p.n),
                           -((-1.0) ** np.arange(p.n))])  # fmt: skip
         vals = {}
@@ -196,7 +218,7 @@ def _actual(model: UncertaintyModel, p: Pendulum, vals: dict) -> Pendulum:
     if "density" in vals:
         q = q.with_densities(vals["density"], model.reference_density)
     for nm in sorted(vals):
-        if nm != "density":
+        if nm != "density" and nm not in _STATE:
             q = eqx.tree_at(lambda r, nm=nm: getattr(r, nm), q, vals[nm])
     return q
 
@@ -301,17 +323,29 @@ class UncertaintySpec:
                 f"{self.token!r}: {self.field} is {sign}, but {what} is {bad:g}{body}."
             )
 
-    def distribution(self, p: Pendulum, reference_density: float = PAPER_DENSITY):
+    def distribution(
+        self, p: Pendulum, reference_density: float = PAPER_DENSITY, start: dict | None = None
+    ):
         """The `Uniform` or `Normal` of this spec for pendulum `p` (nominal values: `p`'s
-        fields, `reference_density` for the density)."""
+        fields, `reference_density` for the density, `start["theta0"]`, `start["thetadot0"]`
+        for the start)."""
         if self.kind == "uniform":
             return Uniform(self.a, self.b)
         if self.kind == "normal":
             low = (np.finfo(np.float64).tiny if self.field in _POSITIVE
                    else 0.0 if self.field in _NONNEGATIVE else -np.inf)  # fmt: skip
             return Normal(self.a, self.b, low)
-        nominal = (np.full(p.n, float(reference_density)) if self.field == "density"
-                   else np.asarray(getattr(p, self.field), np.float64))  # fmt: skip
+        if self.field in _STATE:
+            if start is None or start.get(self.field) is None:
+                raise ValueError(
+                    f"{self.token!r}: a width about the nominal {self.field} needs the nominal "
+                    "start; give LOW,HIGH or MEAN,STD, or pass it."
+                )
+            nominal = np.broadcast_to(np.asarray(start[self.field], np.float64), (p.n,))
+        elif self.field == "density":
+            nominal = np.full(p.n, float(reference_density))
+        else:
+            nominal = np.asarray(getattr(p, self.field), np.float64)
         if self.percent and np.any(nominal == 0):
             raise ValueError(
                 f"{self.token!r}: a relative width of a nominal {self.field} of 0 (body "
@@ -342,7 +376,11 @@ def check_distinct(specs: Sequence[UncertaintySpec]) -> None:
 
 
 def parse_uncertainty(
-    specs: Sequence[str | UncertaintySpec], p: Pendulum, reference_density: float = PAPER_DENSITY
+    specs: Sequence[str | UncertaintySpec],
+    p: Pendulum,
+    reference_density: float = PAPER_DENSITY,
+    theta0: ArrayLike | None = None,
+    thetadot0: ArrayLike | None = 0.0,
 ) -> UncertaintyModel:
     """The model of `FIELD=DIST` strings (one a field) about the nominal pendulum `p`:
 
@@ -352,14 +390,17 @@ def parse_uncertainty(
     - `normal:MEAN,STD`: N(MEAN, STD²) for every body, truncated at 0 for a positive field
       (density, m, J, l, b) and for the damping (c_hat, d_hat), so no draw is non-physical.
 
-    The nominal density is `reference_density` (m and J scale with density / it). A bad spec
+    The nominal density is `reference_density` (m and J scale with density / it); the nominal
+    start, about which `theta0=±W` and `thetadot0=±W` draw the actual one, is `theta0`
+    (needed for those) and `thetadot0` (default at rest). A bad spec
     raises a one-line `ValueError` naming it: unknown field or distribution, a non-number,
     a width <= 0, P >= 100, LOW >= HIGH, STD <= 0, a range or mean where the field is not
     physical (l <= 0, density <= 0, damping < 0, ...), a field given twice.
     """
     parsed = [s if isinstance(s, UncertaintySpec) else UncertaintySpec.parse(s) for s in specs]
     check_distinct(parsed)
-    dists = {s.field: s.distribution(p, reference_density) for s in parsed}
+    start = {"theta0": theta0, "thetadot0": thetadot0}
+    dists = {s.field: s.distribution(p, reference_density, start) for s in parsed}
     return UncertaintyModel(dists, reference_density=float(reference_density))
 
 

@@ -34,6 +34,7 @@ __all__ = [
     "plot_tracking",
     "animate",
     "plot_sweep",
+    "plot_envelopes",
     "plot_before_after",
     "default_bodies",
 ]
@@ -411,6 +412,42 @@ def plot_sweep(result, title="Monte-Carlo sweep", path=None):
         ax.legend(fontsize=8)
     fig.suptitle(f"{title}: {result.succeeded}/{result.samples} succeeded, "
                  f"{result.within_bounds_fraction:.1%} within bounds")  # fmt: skip
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_envelopes(result, title="Monte-Carlo sweep over time", path=None):
+    """The sweep's envelopes over time, on a log scale: at each time of its grid, the median
+    and the 90, 99 and 100 % bands over the successful samples of max over the bodies of
+    $|e_{a,i}|$ and $|\\dot e_{a,i}|$ (with the Eq. 45 bounds) and of the β that Eq. (53)
+    requires (with the β used). `result`: a `SweepResult` (exact quantiles) or the `SweepStats`
+    of a streamed sweep (log-binned, within 12 %), both from their `envelope`; drawn without
+    any per-sample array."""
+    fig, axes = plt.subplots(1, 3, figsize=(14, 3.8), sharex=True)
+    for ax, key, ref, lab, ref_lab in (
+        (axes[0], "abs_e", result.bound_e, r"max$_i$ $|e_{a,i}|$ (rad)", "Eq. (45) bound"),
+        (axes[1], "abs_edot", result.bound_edot, r"max$_i$ $|\dot e_{a,i}|$ (rad/s)",
+         "Eq. (45) bound"),
+        (axes[2], "beta_required", result.beta, "β required by Eq. (53)",
+         f"β used = {result.beta:g}"),
+    ):  # fmt: skip
+        t, med = result.envelope(key, 0.5)
+        bands = [result.envelope(key, q)[1] for q in (0.9, 0.99, 1.0)]
+        # an exact 0 (the error at t = 0) has no place on a log axis: a gap there
+        pos = lambda y: np.where(y > 0, y, np.nan)
+        lower = med
+        for upper, alpha, lab_q in zip(bands, (0.45, 0.3, 0.15), ("90 %", "99 %", "100 %"),
+                                       strict=True):  # fmt: skip
+            ax.fill_between(t, pos(lower), pos(upper), color="C0", alpha=alpha, lw=0,
+                            label=f"≤ {lab_q}")  # fmt: skip
+            lower = upper
+        ax.plot(t, pos(med), color="C0", lw=1.2, label="median")
+        ax.axhline(ref, color="r", ls="--", label=ref_lab)
+        ax.set_yscale("log")
+        ax.set_xlabel("t (s)")
+        ax.set_ylabel(lab)
+        ax.legend(fontsize=7)
+    fig.suptitle(f"{title}: {result.succeeded} successful samples of {result.samples}")
     fig.tight_layout()
     return _save(fig, path)
 

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 import pendax as px
-from pendax import _sweeps
+from pendax import _sweep_stats, _sweeps
 
 pytestmark = pytest.mark.slow  # paper-scale solves or subprocesses: not in `make test-fast`
 
@@ -106,17 +106,21 @@ def test_failed_sample_reported_with_parameters(small, monkeypatch):
     # a failed sample is out of bounds and never the worst sample
     assert not r.stats["within_bounds"].any() and s["within_bounds_fraction"] == 0.0
     assert s["worst_sample"] is None and s["beta_required_max"] is None
-    monkeypatch.setattr(_sweeps, "FAILED_KEPT", 2)  # the list is bounded: the first ones
+    monkeypatch.setattr(_sweep_stats, "FAILED_KEPT", 2)  # the list is bounded: the first ones
     assert [f["index"] for f in r.summary()["failed_samples"]] == [0, 1]
 
 
-def _raw(e, edot, success):
-    """A chunk's raw per-sample results (`_sweeps._chunk`'s input) with these maxima."""
+def _raw(e, edot, success, bounds_time=None, on_nominal=True):
+    """A chunk's raw per-sample results (`_sweeps._chunk`'s input) with these maxima (and the
+    last time the bounds were exceeded: 0, or 0.3 s where a maximum exceeds one)."""
     k = len(e)
-    return {"max_abs_e": np.asarray(e, float), "max_abs_edot": np.asarray(edot, float),
-            "success": np.asarray(success), **{s: np.ones(k) for s in _sweeps.MAXIMA},
-            "final_error": np.zeros(k), "steps": np.full(k, 10),
-            "param_l": np.arange(k, dtype=float)[:, None] * [1.0, 2.0]}  # fmt: skip
+    over = (np.asarray(e) > 1e-6) | (np.asarray(edot) > 1e-6)
+    bt = np.where(over, 0.3, 0.0) if bounds_time is None else np.asarray(bounds_time, float)
+    return {**{s: np.ones(k) for s in _sweeps.MAXIMA}, "max_abs_e": np.asarray(e, float),
+            "max_abs_edot": np.asarray(edot, float), "success": np.asarray(success),
+            "final_error": np.zeros(k), "steps": np.full(k, 10), "bounds_time": bt,
+            "on_nominal": np.full(k, on_nominal), "param_l": np.arange(k, dtype=float)[:, None]
+            * [1.0, 2.0]}  # fmt: skip
 
 
 def test_summary_agrees_with_its_samples(small):
@@ -129,7 +133,8 @@ def test_summary_agrees_with_its_samples(small):
     be, bd = float(case.smc.bound_e), float(case.smc.bound_edot)
     raws = [_raw([1e-9, 3e-9, 2e-9], [1e-8, 1e-8, 1e-8], [True, False, True]),
             _raw([4e-9, 2 * be, -np.inf], [1e-8, 1e-8, -np.inf], [True, True, False])]  # fmt: skip
-    chunks = [_sweeps._chunk(c, 3, 6, raw, case.smc) for c, raw in enumerate(raws)]
+    times = np.linspace(0.0, 1.0, 5)
+    chunks = [_sweeps._chunk(c, 3, 6, 0, raw, times) for c, raw in enumerate(raws)]
     flags = np.concatenate([c.stats["within_bounds"] for c in chunks])
     np.testing.assert_array_equal(flags, [True, False, True, True, False, False])
     stats = _sweeps.SweepStats(be, bd, float(case.smc.beta), float(case.smc.eps))
@@ -145,8 +150,8 @@ def test_summary_agrees_with_its_samples(small):
         assert s["worst_sample"]["l"] == [1.0, 2.0]
     assert mem.within_bounds_fraction == stats.within_bounds_fraction == 0.5
     only_failed = _sweeps.SweepStats(be, bd, 1e5, 1e-4)
-    only_failed.add(_sweeps._chunk(0, 2, 2, _raw([1e-9, 1e-9], [1e-9, 1e-9], [False] * 2),
-                                   case.smc))  # fmt: skip
+    only_failed.add(_sweeps._chunk(0, 2, 2, 0, _raw([1e-9, 1e-9], [1e-9, 1e-9], [False] * 2),
+                                   times))  # fmt: skip
     assert only_failed.summary()["worst_sample"] is None
     assert only_failed.summary()["within_bounds_fraction"] == 0.0
 
@@ -177,7 +182,7 @@ def test_one_failed_sample_and_the_callback_counts_samples(small):
 # what a summary holds apart from the timing and the quantiles (exact in memory, binned streamed)
 _NOT_COMPARED = ("wall_time_s", "samples_per_second", "first_round_s",
                  "steady_samples_per_second", "quantiles", "max_abs_e_quantiles",
-                 "max_abs_edot_quantiles")  # fmt: skip
+                 "max_abs_edot_quantiles", "envelopes")  # fmt: skip
 
 
 def test_streamed_chunks_equal_the_in_memory_results(small):
@@ -204,6 +209,15 @@ def test_streamed_chunks_equal_the_in_memory_results(small):
         assert a[key]["q100"] == b[key]["q100"]
         for q, exact in b[key].items():
             assert exact * (1 - 1e-12) <= a[key][q] <= exact * 10**0.01 * (1 + 1e-12), (key, q)
+    # the envelopes over time: the streamed bands within one log bin (20 a decade) above the
+    # exact ones, the maxima exact
+    ea, eb = a["envelopes"], b["envelopes"]
+    assert ea["t"] == eb["t"] and len(ea["t"]) == _sweeps.ENVELOPE_POINTS and ea["t"][-1] == 0.5
+    for key in _sweep_stats.ENVELOPES:
+        assert ea[key]["q100"] == eb[key]["q100"], key
+        for q, exact in eb[key].items():
+            x, y = np.asarray(exact), np.asarray(ea[key][q])
+            assert np.all((x * (1 - 1e-12) <= y) & (y <= x * 10**0.05 * (1 + 1e-12))), (key, q)
     with pytest.raises(ValueError, match="sink"):
         _run(case, model, 7, chunk_size=3, sink="samples.npy")
 
