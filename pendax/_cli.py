@@ -30,7 +30,7 @@ SWEEP_UNITS = {
     "param_b": "1 (CM ratio)", "param_psi": "rad", "param_c_hat": "N m s/rad",
     "param_d_hat": "N m s^3/rad^3", "max_abs_e, bound_e, final_error": "rad",
     "max_abs_edot, bound_edot": "rad/s", "peak_abs_Qu": "N m", "beta, beta_required": "N m",
-    "wall_time_s": "s",
+    "param_theta0": "rad", "param_thetadot0": "rad/s", "bounds_time": "s", "wall_time_s": "s",
 }  # fmt: skip
 
 
@@ -79,6 +79,9 @@ def _reproduce(args) -> int:
     return 0
 
 
+_CLUSTER = {"joined": False}
+
+
 def _init_distributed(args) -> None:
     """Join a `jax.distributed` cluster before any JAX computation, if asked."""
     explicit = args.coordinator is not None
@@ -86,6 +89,7 @@ def _init_distributed(args) -> None:
         return
     import jax
 
+    _CLUSTER["joined"] = True
     jax.config.update("jax_cpu_collectives_implementation", "gloo")  # CPU hosts; GPUs ignore it
     # a program with CPU collectives loaded from the persistent cache aborted in the all-gather
     # (jaxlib 0.12.0.1, gloo): a cluster compiles afresh
@@ -122,12 +126,20 @@ def _rerun_command(args, specs, delta: float) -> str:
     return shlex.join(cmd)
 
 
+def _sweep_settings(args, specs, model, delta: float) -> dict:
+    """What defines a sweep's samples and numbers (a resumed sweep must have the same)."""
+    return {"samples": args.samples, "seed": args.seed, "case": args.case, "n": args.n,
+            "start": args.start, "guard": args.guard, "delta": delta, "t1": args.t1,
+            "rtol": args.rtol, "atol": args.atol, "uncertainty": model.to_json()}  # fmt: skip
+
+
 def _sweep(args) -> int:
     _init_distributed(args)
     import jax
 
     import pendax as px
 
+    from . import _sweep_folder as folder
     from ._distributed import sweep_plan
 
     log = _Log(args.quiet)
@@ -136,15 +148,30 @@ def _sweep(args) -> int:
                          guard=args.guard)  # fmt: skip
     specs, halfwidth = _sweep_specs(args)
     try:
-        model = parse_uncertainty(specs, case.p)
+        model = parse_uncertainty(specs, case.p, theta0=case.theta0)
     except ValueError as err:
         raise ValueError(f"--uncertainty {err}") from None
-    out = prepare_folder(args.out, args.force) if lead else Path(args.out)
+    delta = float(case.controller.delta)
+    settings = _sweep_settings(args, specs, model, delta)
+    out = Path(args.out)
+    prior = None
+    if args.resume:
+        try:
+            prior = ("ok", folder.resume(out, settings)) if lead else None
+        except ValueError as err:
+            prior = ("error", str(err))
+        kind, prior = folder.share(prior, lead)
+        if kind == "error":
+            raise ValueError(prior)
+    elif lead:
+        folder.start(out, args.force, settings, args.command_line)
+    keep = 0 if prior is None else prior.samples
     per, devices, n_chunks = sweep_plan(args.samples, args.chunk, jax.local_device_count())
     log(
         f"sweep: {args.samples} samples, case ({args.case}), n = {args.n}, "
         f"{'; '.join(sp.token for sp in specs)}, seed {args.seed}; {n_chunks} chunk(s) of {per} "
         f"samples on each of {devices} device(s), {jax.process_count()} process(es)"
+        + (f"; resuming after sample {keep}" if args.resume else "")
     )
     log("sweep: nominal solve (dense output), then compiling the per-device program")
 
@@ -152,25 +179,31 @@ def _sweep(args) -> int:
         eta = (total - done) * elapsed / done
         log(f"sweep: {done}/{total} samples, {done / elapsed:.2f} samples/s, ETA {eta:.0f} s")
 
-    # per-sample records go to disk chunk by chunk (process 0), the summary and the figures
-    # come from the running reductions: memory is bounded by the chunk
-    records = (stream_records(out / "samples.npy", args.samples, out) if lead
+    # per-sample records go to disk chunk by chunk (process 0) with a checkpoint of the running
+    # reductions after each; the summary and the figures come from those: memory is bounded
+    # by the chunk, and a killed sweep resumes from its last chunk
+    records = (stream_records(out / "samples.npy", args.samples, out, keep=keep) if lead
                else contextlib.nullcontext(lambda rows: None))  # fmt: skip
-    with records as append:
-        res = px.sweep(
-            case.p, case.controller, case.smc, case.theta0, model, args.samples, args.seed,
-            t1=args.t1, rtol=args.rtol, atol=args.atol, chunk_size=args.chunk, callback=on_chunk,
-            sink=lambda chunk: append(chunk.records()),
-        )  # fmt: skip
+    try:
+        with records as append:
+            res = px.sweep(
+                case.p, case.controller, case.smc, case.theta0, model, args.samples, args.seed,
+                t1=args.t1, rtol=args.rtol, atol=args.atol, chunk_size=args.chunk,
+                callback=on_chunk, sink=lambda chunk: append(chunk.records()),
+                checkpoint=(lambda st: folder.save_checkpoint(out, st)) if lead else None,
+                resume=prior,
+            )  # fmt: skip
+    except OSError as err:
+        raise RuntimeError(_write_failed(err, out, args)) from None
     if not lead:
         return 0
-    delta = float(case.controller.delta)
     summary = {"case": args.case, "n": args.n, "start": args.start, "guard": args.guard,
                "delta": delta, "seed": args.seed, "t1": args.t1, "rtol": args.rtol,
                "atol": args.atol, "chunk": args.chunk, "density_halfwidth": halfwidth,
                "uncertainty_options": [sp.token for sp in specs],
                "uncertainty": model.to_json(), "rerun": _rerun_command(args, specs, delta),
-               **res.summary(), "meta": run_metadata(SWEEP_UNITS, args.command_line)}  # fmt: skip
+               **res.summary(), "meta": {**run_metadata(SWEEP_UNITS, args.command_line),
+                                         "resumed_after_sample": keep if args.resume else None}}  # fmt: skip
     write_json(out / "summary.json", summary, out)
     if not args.no_figures:
         from . import plots as pl
@@ -178,21 +211,43 @@ def _sweep(args) -> int:
         log("sweep: figures (and the worst sample's coupled run)")
         write_atomic(out / "histograms.png",
                      lambda tmp: pl.plot_sweep(res, f"Case ({args.case})", tmp), out)  # fmt: skip
+        write_atomic(out / "envelopes.png",
+                     lambda tmp: pl.plot_envelopes(res, f"Case ({args.case})", tmp), out)  # fmt: skip
         worst = summary["worst_sample"]  # None if no sample succeeded
         if worst is not None:
             w = worst["index"]
             pa = model.actual(case.p, {k: np.asarray(worst[k]) for k in model.dists})
+            a0, ad0 = model.start({k: np.asarray(worst[k]) for k in model.dists}, case.theta0)
             u = px.simulate_uncertain(case.p, pa, case.controller, case.smc, case.theta0,
-                                      t1=args.t1)  # fmt: skip
+                                      t1=args.t1, theta_a0=a0, thetadot_a0=ad0)  # fmt: skip
             write_atomic(out / "worst_sample_tracking.png", lambda tmp: pl.plot_tracking(
                 u.t, u.e, u.edot, res.bound_e, res.bound_edot,
                 title=f"worst sample #{w}: tracking errors", path=tmp), out)  # fmt: skip
+    folder.finish(out)
     beta_max = summary["beta_required_max"]
     print(f"[pendax] {summary['succeeded']}/{summary['samples']} succeeded, within bounds "
           f"{summary['within_bounds_fraction']:.1%}, beta required max "
           f"{'-' if beta_max is None else f'{beta_max:.1f}'}, "
           f"{summary['samples_per_second']:.2f} samples/s on {summary['devices']} device(s); results in {out.resolve()}")  # fmt: skip
     return 0
+
+
+def _write_failed(err: OSError, out: Path, args) -> str:
+    """The one-line error of a sweep whose results could not be written."""
+    where = err.filename or out
+    if not out.is_dir():
+        return f"writing {where}: {err.strerror}; the results folder {out} is gone."
+    try:
+        held = int(np.load(out / "samples.partial.npy", mmap_mode="r").shape[0])
+    except (OSError, ValueError):
+        held = 0
+    again = shlex.join(["pendax", *(a for a in args.argv if a not in ("--force", "--resume")),
+                        "--resume"])  # fmt: skip
+    return (
+        f"writing {where}: {err.strerror}. The {held} complete samples are in "
+        f"{out / 'samples.partial.npy'} (numpy.load reads it); once there is room, continue "
+        f"with: {again}"
+    )
 
 
 def _tune(args) -> int:
@@ -342,10 +397,14 @@ def build_parser() -> argparse.ArgumentParser:
         "the nominal controller and the sliding-mode add-on. Writes to --out: samples.npy, one "
         "record per sample (fields param_<field> for every uncertain field, per body; success, "
         "max_abs_e, max_abs_edot, within_bounds (False for a failed sample), max_norm_s, "
-        "beta_required, peak_abs_Qu, final_error, steps; load with numpy.load(path, "
+        "beta_required, peak_abs_Qu, final_error, steps, bounds_time (the time from which the "
+        "Eq. (45) bounds held at every step, 0 if throughout); load with numpy.load(path, "
         "mmap_mode='r')), streamed to disk chunk by chunk so memory is bounded by the chunk "
-        "whatever --samples; summary.json (with the resolved uncertainty and the 'rerun' "
-        "command); histograms.png and worst_sample_tracking.png.",
+        "whatever --samples (as samples.partial.npy while it runs: the complete samples so far, "
+        "which --resume continues after a kill); summary.json (with the resolved uncertainty, "
+        "the 'rerun' command and the envelopes over time: median, 90/99/100 %% bands of "
+        "|e_a|(t), |edot_a|(t) and beta required(t)); histograms.png, envelopes.png and "
+        "worst_sample_tracking.png.",
     )  # fmt: skip
     w.add_argument("--samples", type=_count, default=1000, help="number of actual pendulums")
     w.add_argument("--seed", type=_seed, default=0, help="sample i is drawn from fold_in(seed, i)")
@@ -369,7 +428,9 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--uncertainty", action="append", type=_uncertainty_spec, default=None,
                    metavar="FIELD=DIST",
                    help="draw the actual pendulums' FIELD (density, m, J, l, b, psi, c_hat, "
-                   "d_hat; per body) from DIST: uniform:±W (nominal ± W; +-W too), uniform:±P%% "
+                   "d_hat; or the actual start theta0, thetadot0 in rad, rad/s, about the "
+                   "nominal start: Remark 5, the Eq. (45) bounds then hold from some time on; "
+                   "per body) from DIST: uniform:±W (nominal ± W; +-W too), uniform:±P%% "
                    "(nominal ± P %%, P < 100), uniform:LOW,HIGH, or normal:MEAN,STD (truncated at "
                    "0 for density, m, J, l, b, c_hat and d_hat, so no draw is non-physical). "
                    "Repeat for more fields, once a field; the others keep their nominal values "
@@ -384,6 +445,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "sample's numbers never depend on it, nor on the sample, device or process "
                    "count")  # fmt: skip
     w.add_argument("--no-figures", action="store_true", help="write no figures")
+    w.add_argument("--resume", action="store_true",
+                   help="continue the unfinished sweep in --out (killed, or stopped by a full "
+                   "disk) after its last complete chunk, with the same options (refused "
+                   "otherwise); ends with the uninterrupted sweep's samples.npy and summary")  # fmt: skip
     w.add_argument("--distributed", choices=["off", "auto"], default="off",
                    help="auto: join a jax.distributed cluster detected from the environment "
                    "(SLURM, ...); see --coordinator for an explicit one")  # fmt: skip
@@ -438,6 +503,8 @@ def _check_args(ap, args, argv) -> None:
         if args.halfwidth is not None and "density" in fields:
             ap.error(f"--halfwidth and --uncertainty {fields['density']} both set the density; "
                      "give one")  # fmt: skip
+        if args.resume and args.force:
+            ap.error("--resume and --force exclude each other (continue, or start over)")
         given = [args.num_processes is not None, args.process_id is not None]
         if args.coordinator is None and any(given):
             ap.error("--num-processes/--process-id need --coordinator")
@@ -459,12 +526,19 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     _check_args(ap, args, argv)
     args.command_line = " ".join(["pendax", *argv])
+    args.argv = argv
     if hasattr(args, "no_cache"):
         enable_compilation_cache(off=args.no_cache)
     try:
         return args.func(args)
     except (ValueError, RuntimeError) as err:
         print(f"pendax: error: {err}", file=sys.stderr)
+        if _CLUSTER["joined"]:
+            # a peer is gone or will not follow: leave now, not after jax.distributed's
+            # shutdown barrier times out and aborts the process
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(2)
         return 2
 
 

@@ -4,14 +4,16 @@ A folder is checked *before* any compute (it must be a creatable, writable folde
 unless `force`); with `force` only what pendax wrote there before (listed in its manifest) is
 removed. Every file is written under a temporary name in the same folder and renamed into
 place, so a crash leaves no half-written file; each write is recorded in the manifest. A file
-written over a whole run (`stream_records`) has its temporary name in the manifest meanwhile, so
-`--force` also clears what a killed run left.
+written over a whole run (`stream_records`) grows as `<stem>.partial.npy`, a valid file of the
+rows so far at every moment (what a killed run leaves, and what a resumed one continues), in the
+manifest meanwhile, so `--force` also clears it.
 """
 
 from __future__ import annotations
 
 import contextlib
 import datetime
+import errno
 import json
 import os
 import subprocess
@@ -88,8 +90,11 @@ def _record(root: Path, path: Path) -> None:
 def write_atomic(path: str | os.PathLike, writer: Callable[[Path], object], root=None) -> Path:
     """Write `path` through `writer(tmp_path)` (a temporary name with the same suffix, in the
     same folder), then rename it into place; record it in `root`'s manifest (default: the
-    file's folder)."""
+    file's folder). A `root` that no longer exists is an error (`FileNotFoundError`), never
+    created again."""
     path = Path(path)
+    if root is not None and not Path(root).is_dir():  # removed under a run: never recreate it
+        raise FileNotFoundError(errno.ENOENT, "the results folder is gone", str(root))
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}{path.suffix}")
     try:
@@ -111,44 +116,82 @@ def _unrecord(root: Path, path: Path) -> None:
         os.replace(tmp, root / MANIFEST)
 
 
+def _partial(path: Path) -> Path:
+    return path.with_name(f"{path.stem}.partial{path.suffix}")
+
+
+def _npy_header(dtype: np.dtype, rows: int, size: int) -> bytes:
+    """A `.npy` (format 1.0) header of `rows` records of `dtype`, padded to `size` bytes."""
+    d = {"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False, "shape": (rows,)}
+    text = repr(d).encode("latin1")
+    if len(text) + 11 > size:
+        raise ValueError(f"npy header of {len(text)} bytes does not fit in {size}.")
+    return b"\x93NUMPY\x01\x00" + (size - 10).to_bytes(2, "little") + text.ljust(size - 11) + b"\n"
+
+
 @contextlib.contextmanager
 def stream_records(
-    path: str | os.PathLike, length: int, root=None
+    path: str | os.PathLike, length: int, root=None, keep: int = 0
 ) -> Iterator[Callable[[np.ndarray], None]]:
     """Write the `.npy` file `path` of `length` records as they come, without holding them:
-    yields `append(rows)` (arrays of one dtype, in order; the first fixes the dtype), which
-    appends to a temporary name listed in `root`'s manifest meanwhile (default: the file's
-    folder). When the block ends with all `length` rows written the file is renamed into place
-    and recorded; if it raises, or fewer rows came, the temporary file is removed."""
+    yields `append(rows)` (1-d record arrays of one dtype, in order; the first fixes it).
+
+    The rows go to `<stem>.partial.npy` beside it (listed in `root`'s manifest, default the
+    file's folder), which is at every moment a valid `.npy` of the rows appended so far: each
+    append is synced to disk before its header counts it, so a kill, a full disk or an error
+    leaves the complete rows readable (`numpy.load`). When the block ends with all `length`
+    rows, the file is renamed to `path`. `keep=k` continues a partial file after its first `k`
+    rows (resuming after a kill; later rows are dropped).
+    """
     path = Path(path)
     root = Path(root) if root is not None else path.parent
-    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}{path.suffix}")
-    _record(root, tmp)
-    done, dtype = 0, None
-    try:
-        with open(tmp, "wb") as fh:
+    part = _partial(path)
+    if keep and keep == length and path.exists() and not part.exists():
+        yield lambda rows: None  # finished before: nothing to write
+        return
+    _record(root, part)
+    done, dtype, offset = 0, None, 0
+    with open(part, "r+b" if keep else "wb") as fh:
+        if keep:
+            try:
+                np.lib.format.read_magic(fh)
+                shape, _, dtype = np.lib.format.read_array_header_1_0(fh)
+            except (ValueError, OSError) as err:
+                raise ValueError(f"{part}: not a partial record file ({err}).") from None
+            offset = fh.tell()
+            if shape[0] < keep:
+                raise ValueError(f"{part}: holds {shape[0]} complete rows, fewer than {keep}.")
+            fh.truncate(offset + keep * dtype.itemsize)
+            fh.seek(0, os.SEEK_END)
+            done = keep
 
-            def append(rows: np.ndarray) -> None:
-                nonlocal done, dtype
-                if dtype is None:
-                    dtype = rows.dtype
-                    header = {"descr": np.lib.format.dtype_to_descr(dtype),
-                              "fortran_order": False, "shape": (length, *rows.shape[1:])}  # fmt: skip
-                    np.lib.format.write_array_header_1_0(fh, header)
-                if rows.dtype != dtype or done + len(rows) > length:
-                    raise ValueError(f"{path.name}: rows of {rows.dtype} after {done} rows of "
-                                     f"{dtype}, of {length} in all.")  # fmt: skip
-                fh.write(np.ascontiguousarray(rows).tobytes())
-                done += len(rows)
+        def append(rows: np.ndarray) -> None:
+            nonlocal done, dtype, offset
+            if dtype is None:
+                dtype = rows.dtype
+                full = np.lib.format.dtype_to_descr(dtype)
+                offset = 64 * ((len(repr({"descr": full, "fortran_order": False,
+                                          "shape": (length,)})) + 11) // 64 + 1)  # fmt: skip
+                fh.write(_npy_header(dtype, 0, offset))
+            if rows.dtype != dtype or done + len(rows) > length:
+                raise ValueError(f"{path.name}: rows of {rows.dtype} after {done} rows of "
+                                 f"{dtype}, of {length} in all.")  # fmt: skip
+            fh.write(np.ascontiguousarray(rows).tobytes())
+            fh.flush()
+            os.fsync(fh.fileno())
+            done += len(rows)
+            fh.seek(0)
+            fh.write(_npy_header(dtype, done, offset))
+            fh.flush()
+            os.fsync(fh.fileno())
+            fh.seek(0, os.SEEK_END)
 
-            yield append
-        if done != length:
-            raise RuntimeError(f"{path.name}: {done} of {length} rows written.")
-        os.replace(tmp, path)
-        _record(root, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-        _unrecord(root, tmp)
+        yield append
+    if done != length:
+        raise RuntimeError(f"{path.name}: {done} of {length} rows written.")
+    os.replace(part, path)
+    _record(root, path)
+    _unrecord(root, part)
 
 
 def write_json(path: str | os.PathLike, obj, root=None) -> Path:

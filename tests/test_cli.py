@@ -112,11 +112,13 @@ def test_bad_arguments_exit_nonzero(argv, capsys):
 def test_sweep_writes_the_report(tmp_path, capsys, monkeypatch):
     """`pendax sweep` streams one record per sample to `samples.npy`, which loads back (memory-
     mapped) and matches the summary; a folder it wrote is refused without --force; a crash
-    leaves no samples.npy nor a temporary; --force replaces only what pendax wrote."""
+    leaves no samples.npy but the complete samples in samples.partial.npy (listed in the
+    manifest) and its resume files; --force replaces only what pendax wrote."""
     out = tmp_path / "sweep"
     argv = ["sweep", "--chunk", "3", "--t1", "1.0", "--out", str(out), "--quiet"]
     assert main([*argv, "--samples", "5"]) == 0
-    files = ["samples.npy", "summary.json", "histograms.png", "worst_sample_tracking.png"]
+    files = ["samples.npy", "summary.json", "histograms.png", "envelopes.png",
+             "worst_sample_tracking.png"]  # fmt: skip
     for f in files:
         assert (out / f).is_file() and (out / f).stat().st_size > 0, f
     assert sorted(p.name for p in out.iterdir()) == sorted([*files, MANIFEST])
@@ -149,27 +151,44 @@ def test_sweep_writes_the_report(tmp_path, capsys, monkeypatch):
     assert main([*argv, "--samples", "5"]) == 2  # results there: refused before any compute
     assert "not empty" in capsys.readouterr().err
 
-    def crash(self):
-        held = json.loads((out / MANIFEST).read_text())
-        assert [n for n in held if n.startswith(".samples.tmp")], held  # --force would clear it
-        raise RuntimeError("simulated crash")
+    calls = []
 
+    def crash(self):
+        calls.append(len(self))
+        held = json.loads((out / MANIFEST).read_text())
+        assert "samples.partial.npy" in held, held  # --force would clear it
+        if len(calls) == 2:
+            raise RuntimeError("simulated crash")
+        return records(self)
+
+    records = SweepChunk.records
     (out / "notes.txt").write_text("mine")
     with monkeypatch.context() as m:
         m.setattr(SweepChunk, "records", crash)
         assert main([*argv, "--samples", "5", "--force", "--no-figures"]) == 2
     assert "simulated crash" in capsys.readouterr().err
-    assert sorted(p.name for p in out.iterdir()) == [MANIFEST, "notes.txt"]
-    assert json.loads((out / MANIFEST).read_text()) == []
+    assert sorted(p.name for p in out.iterdir()) == sorted(
+        [
+            MANIFEST,
+            "notes.txt",
+            "samples.partial.npy",
+            ".sweep-checkpoint.pkl",
+            ".sweep-resume.json",
+        ]
+    )
+    assert np.load(out / "samples.partial.npy").shape == (3,)  # the first chunk, complete
     assert main([*argv, "--force", "--no-figures", "--samples", "2"]) == 0
     assert np.load(out / "samples.npy").shape == (2,) and (out / "notes.txt").read_text() == "mine"
-    # a killed run leaves its temporary, listed in the manifest: --force clears it
+    assert sorted(p.name for p in out.iterdir()) == sorted(
+        [MANIFEST, "notes.txt", "samples.npy", "summary.json"]
+    )
+    # a killed run leaves its partial file, listed in the manifest: --force clears it
     with pytest.raises(RuntimeError, match="1 of 3 rows"):
         with stream_records(out / "more.npy", 3, out) as append:
             append(np.zeros(1))
-            (left,) = out.glob(".more.tmp*")
-            prepare_folder(out, force=True)
-            assert not left.exists() and sorted(p.name for p in out.iterdir()) == ["notes.txt"]
+            assert np.load(out / "more.partial.npy").shape == (1,)
+    prepare_folder(out, force=True)
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt"]
     with pytest.raises(SystemExit) as err:
         main(["sweep", "--samples", "0", "--out", str(out)])
     assert err.value.code == 2
