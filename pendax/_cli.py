@@ -194,7 +194,7 @@ def _sweep(args) -> int:
                 resume=prior,
             )  # fmt: skip
     except OSError as err:
-        raise RuntimeError(_write_failed(err, out, args)) from None
+        raise RuntimeError(folder.write_failed(err, out, args.argv)) from None
     if not lead:
         return 0
     summary = {"case": args.case, "n": args.n, "start": args.start, "guard": args.guard,
@@ -232,22 +232,39 @@ def _sweep(args) -> int:
     return 0
 
 
-def _write_failed(err: OSError, out: Path, args) -> str:
-    """The one-line error of a sweep whose results could not be written."""
-    where = err.filename or out
-    if not out.is_dir():
-        return f"writing {where}: {err.strerror}; the results folder {out} is gone."
+def _load_problem(spec: str, t1: float):
+    """The `TuningProblem` that `--problem FILE.py:NAME` names: `NAME(t1)` of that file."""
+    import importlib.util
+
+    from ._objectives import TuningProblem
+
+    path, colon, name = spec.rpartition(":")
+    if not colon or not path or not name.isidentifier():
+        raise ValueError(f"--problem {spec}: expected FILE.py:NAME, e.g. mine.py:problem.")
+    file = Path(path)
+    if not file.is_file():
+        raise ValueError(f"--problem {spec}: no file {file}.")
     try:
-        held = int(np.load(out / "samples.partial.npy", mmap_mode="r").shape[0])
-    except (OSError, ValueError):
-        held = 0
-    again = shlex.join(["pendax", *(a for a in args.argv if a not in ("--force", "--resume")),
-                        "--resume"])  # fmt: skip
-    return (
-        f"writing {where}: {err.strerror}. The {held} complete samples are in "
-        f"{out / 'samples.partial.npy'} (numpy.load reads it); once there is room, continue "
-        f"with: {again}"
-    )
+        loader = importlib.util.spec_from_file_location(f"pendax_problem_{file.stem}", file)
+        module = importlib.util.module_from_spec(loader)
+        loader.loader.exec_module(module)
+    except Exception as err:  # the user's file: any error there is theirs to see, in one line
+        raise ValueError(f"--problem {spec}: running {file} raised {type(err).__name__}: "
+                         f"{err}") from None  # fmt: skip
+    fn = getattr(module, name, None)
+    if not callable(fn):
+        raise ValueError(f"--problem {spec}: {file} defines no function {name}.")
+    try:
+        prob = fn(t1)
+    except ValueError:
+        raise
+    except Exception as err:
+        raise ValueError(f"--problem {spec}: {name}({t1!r}) raised {type(err).__name__}: "
+                         f"{err}") from None  # fmt: skip
+    if not isinstance(prob, TuningProblem):
+        raise ValueError(f"--problem {spec}: {name}(t1) must return a TuningProblem (from "
+                         f"pendax.make_problem), got {type(prob).__name__}.")  # fmt: skip
+    return prob
 
 
 def _tune(args) -> int:
@@ -259,11 +276,12 @@ def _tune(args) -> int:
             f"--samples {args.samples}: robust tuning needs an uncertain objective (robust, "
             f"track, Qu); '{args.objective}' tunes the nominal system, where it has no effect."
         )
+    problem = None if args.problem is None else _load_problem(args.problem, args.t1)
     out = prepare_folder(args.out, args.force)
     summary = px.run_tuning_report(
         args.objective, args.steps, str(out), args.t1, case=args.case, optimizer=args.optimizer,
         lr=args.lr, n=args.n, eval_t1=args.eval_t1, samples=args.samples, free_alpha=args.free_alpha,
-        progress=not args.quiet,
+        progress=not args.quiet, problem=problem,
     )  # fmt: skip
     print(
         json.dumps({k: v for k, v in summary.items() if not isinstance(v, list | dict)}, indent=1)
@@ -479,6 +497,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="robust tuning over S sampled actual systems (uncertain objectives only)")  # fmt: skip
     t.add_argument("--free-alpha", action="store_true",
                    help="tune alpha below 2 a12/a2 instead of tying it")  # fmt: skip
+    t.add_argument("--problem", default=None, metavar="FILE.py:NAME",
+                   help="tune a pendulum of one's own: NAME(t1) in FILE.py returns a "
+                   "pendax.make_problem(...) (its pendulum, start, target, controller, "
+                   "uncertainty; uncertain=True for robust, track, Qu), called with --t1; "
+                   "replaces --case, --n and --samples")  # fmt: skip
     t.set_defaults(func=_tune)
     i = sub.add_parser("info", help="print the paper system's parameters, M and F at rest")
     i.set_defaults(func=_info)
@@ -494,6 +517,10 @@ def _check_args(ap, args, argv) -> None:
             if name in seen and name != "--uncertainty":  # one --uncertainty a field
                 ap.error(f"{name} given more than once")
             seen.add(name)
+    if args.command == "tune" and args.problem is not None:
+        for opt in ("--case", "--n", "--samples"):
+            if opt in seen:
+                ap.error(f"{opt} and --problem exclude each other (the problem holds its own)")
     if args.command == "sweep":
         try:
             check_distinct(args.uncertainty or [])

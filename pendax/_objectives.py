@@ -355,7 +355,10 @@ def _adjoint(problem: TuningProblem):
     return diffrax.RecursiveCheckpointAdjoint(checkpoints=problem.checkpoints)
 
 
-def _controllers(gains, problem: TuningProblem):
+def problem_controllers(gains, problem: TuningProblem):
+    """The `LyapunovController` and `SlidingModeController` that `problem` runs for `gains`:
+    the paper's with V (Eq. 35) of these gains, or the problem's own `controller` with its V
+    and `delta` replaced."""
     ctrl, smc = controllers(gains, problem.theta_f, problem.delta)
     if problem.controller is not None:  # the user's N, guard, method, band; the tuned V
         ctrl = eqx.tree_at(lambda c: (c.V, c.delta), problem.controller, (ctrl.V, ctrl.delta))
@@ -408,7 +411,7 @@ def trajectory(gains: Mapping[str, Array], problem: TuningProblem) -> Trajectory
     solves the nominal loop once (dense output) and the tracking error of each actual pendulum
     against it (`TrackingErrorLoop`); for a batched `problem.p_actual` every leaf has a leading
     batch axis (vmap over the actual systems; the nominal leaves repeated)."""
-    ctrl, smc = _controllers(gains, problem)
+    ctrl, smc = problem_controllers(gains, problem)
     traj, nominal = _nominal_run(gains, problem, ctrl)
     if not problem.uncertain:
         return traj

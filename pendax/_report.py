@@ -6,10 +6,16 @@ from __future__ import annotations
 import os
 from collections.abc import Sequence
 
+import jax
 import jax.numpy as jnp
 
-from ._gains import controllers
-from ._objectives import OBJECTIVE_TERMS, UNCERTAIN_TERMS, make_problem
+from ._objectives import (
+    OBJECTIVE_TERMS,
+    UNCERTAIN_TERMS,
+    TuningProblem,
+    make_problem,
+    problem_controllers,
+)
 from ._outputs import run_metadata, write_atomic, write_json
 from ._paper import paper_case
 from ._simulate import simulate, simulate_uncertain
@@ -51,18 +57,15 @@ def parse_objective(objective: str) -> tuple[dict, tuple, bool]:
     return weights, (("k",) if unc else ("a1", "a12")), unc
 
 
-def _evaluate(case, n, t1, gains, uncertain):
+def _evaluate(prob: TuningProblem, p_actual, t1, gains, uncertain):
     """Full-accuracy run (pendax.simulate*) for the summary: time, steps, peaks, min r."""
-
-    pc = paper_case(case, n=n)
-    prob = make_problem(case, n, t1)
-    ctrl, smc = controllers({k: jnp.asarray(v) for k, v in gains.items()}, prob.theta_f, prob.delta)
+    ctrl, smc = problem_controllers({k: jnp.asarray(v) for k, v in gains.items()}, prob)
     if uncertain:
         run = lambda: simulate_uncertain(
-            pc.p, pc.p_actual, ctrl, smc, pc.theta0, t1=t1, throw=False
+            prob.p, p_actual, ctrl, smc, prob.theta0, t1=t1, throw=False
         )
     else:
-        run = lambda: simulate(pc.p, ctrl, pc.theta0, t1=t1, save_steps=True, throw=False)
+        run = lambda: simulate(prob.p, ctrl, prob.theta0, t1=t1, save_steps=True, throw=False)
     run()  # compile
     res = run()
     out = dict(
@@ -71,7 +74,7 @@ def _evaluate(case, n, t1, gains, uncertain):
         steps=int(res.stats["steps"]),
         peak_torque=float(jnp.max(jnp.abs(res.Q_c))),
         V_final_over_V0=float(res.V[-1] / res.V[0]),
-        terminal_error=float(jnp.linalg.norm(res.theta[-1] - pc.theta_final)),
+        terminal_error=float(jnp.linalg.norm(res.theta[-1] - prob.theta_f)),
     )
     if uncertain:
         out["peak_Qu"] = float(jnp.max(jnp.abs(res.Q_u)))
@@ -100,6 +103,7 @@ def run_tuning_report(
     rtol: float | None = None,
     atol: float | None = None,
     progress: bool = True,
+    problem: TuningProblem | None = None,
     **tune_kwargs,
 ) -> dict:
     """Tune for `objective` over [0, `t1`] and write `history.json`, `summary.json` and
@@ -114,6 +118,11 @@ def run_tuning_report(
     the preset's (0.05; 0.3 for "singular" and "robust"); `rtol`/`atol` (the nominal tuning
     solve's, default `TUNE_RTOL`/`TUNE_ATOL`) and `**tune_kwargs` (e.g. `bounds`, `extra`,
     `ftol`) go to `make_problem` / `tune`. Returns the summary dict.
+
+    `problem` (a `make_problem` of one's own pendulum, start, target, controller or
+    uncertainty) replaces the paper's `case` and `n` (and `samples`, `rtol`, `atol`, which it
+    already holds); an uncertain objective needs it built with `uncertain=True`. Its before/after
+    runs use its own pendulum, start and target; a robust problem's, its first actual pendulum.
     """
     weights, default_names, uncertain = parse_objective(objective)
     if lr is None:
@@ -121,7 +130,27 @@ def run_tuning_report(
     names = tuple(names) if names is not None else default_names
     if free_alpha and "alpha" not in names:
         names = names + ("alpha",)
-    prob = make_problem(case, n, t1, uncertain=uncertain, samples=samples, rtol=rtol, atol=atol)
+    if problem is None:
+        prob = make_problem(case, n, t1, uncertain=uncertain, samples=samples, rtol=rtol,
+                            atol=atol)  # fmt: skip
+        p_actual = paper_case(case, n=n).p_actual  # the paper's densities, as in Sect. 4.2
+        theta_final, label, n = paper_case(case, n=n).theta_final, case, n
+    else:
+        if not isinstance(problem, TuningProblem):
+            raise ValueError(f"problem: must be a TuningProblem (from make_problem), got "
+                             f"{type(problem).__name__}.")  # fmt: skip
+        if uncertain != problem.uncertain:
+            need = "uncertain=True" if uncertain else "uncertain=False (the default)"
+            raise ValueError(
+                f"problem: the objective {objective!r} is {'un' if not uncertain else ''}"
+                f"certain{'' if uncertain else ' (nominal)'}; build the problem with "
+                f"make_problem(..., {need})."
+            )
+        prob, t1, n, label = problem, problem.t1, problem.p.n, "own"
+        p_actual = problem.p_actual
+        if problem.batched:
+            p_actual = jax.tree_util.tree_map(lambda x: x[0], p_actual)
+        theta_final = problem.theta_f
     res = tune(
         prob, weights, names=names, free_alpha=free_alpha, steps=steps, optimizer=optimizer,
         lr=lr, progress=progress, **tune_kwargs,
@@ -129,10 +158,10 @@ def run_tuning_report(
     os.makedirs(out_dir, exist_ok=True)
     write_json(os.path.join(out_dir, "history.json"), res.history)
     T = float(eval_t1 or t1)
-    before, rb = _evaluate(case, n, T, res.initial_gains, uncertain)
-    after, ra = _evaluate(case, n, T, res.gains, uncertain)
+    before, rb = _evaluate(prob, p_actual, T, res.initial_gains, uncertain)
+    after, ra = _evaluate(prob, p_actual, T, res.gains, uncertain)
     summary = dict(
-        objective=objective, weights=weights, tuned=list(names), case=case, n=n, t1=t1,
+        objective=objective, weights=weights, tuned=list(names), case=label, n=n, t1=t1,
         eval_t1=T, optimizer=optimizer, lr=lr, iterations=res.iterations,
         stop_reason=res.stop_reason, initial_gains=res.initial_gains, final_gains=res.gains,
         objective_before=res.initial_objective, objective_after=res.objective,
@@ -148,9 +177,8 @@ def run_tuning_report(
     write_json(os.path.join(out_dir, "summary.json"), summary)
     from . import plots
 
-    theta_f = paper_case(case, n=n).theta_final
     write_atomic(
         os.path.join(out_dir, "before_after.png"),
-        lambda tmp: plots.plot_before_after(rb, ra, res, uncertain, tmp, theta_f),
+        lambda tmp: plots.plot_before_after(rb, ra, res, uncertain, tmp, theta_final),
     )
     return summary

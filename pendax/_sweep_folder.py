@@ -16,16 +16,20 @@ from __future__ import annotations
 
 import json
 import pickle
+import shlex
 import zlib
 from pathlib import Path
 
+import jax
 import numpy as np
+from jax.experimental import multihost_utils
 
 from ._cache import _environment
 from ._outputs import _manifest, _unrecord, prepare_folder, write_atomic
 from ._sweep_stats import SweepStats
 
-__all__ = ["RESUME", "CHECKPOINT", "start", "resume", "save_checkpoint", "finish", "share"]
+__all__ = ["RESUME", "CHECKPOINT", "start", "resume", "save_checkpoint", "finish", "share",
+           "write_failed"]  # fmt: skip
 
 RESUME = ".sweep-resume.json"
 CHECKPOINT = ".sweep-checkpoint.pkl"
@@ -97,15 +101,30 @@ def finish(out: Path) -> None:
 
 def share(obj, lead: bool):
     """`obj` of process 0 on every process of a `jax.distributed` run (pickled, broadcast)."""
-    import jax
-    from jax.experimental import multihost_utils
-
     if jax.process_count() == 1:
         return obj
     blob = np.frombuffer(pickle.dumps(obj), np.uint8) if lead else None
     size = multihost_utils.broadcast_one_to_all(np.int64(len(blob) if lead else 0))
     buf = blob if lead else np.zeros(int(size), np.uint8)
     return pickle.loads(np.asarray(multihost_utils.broadcast_one_to_all(buf)).tobytes())
+
+
+def write_failed(err: OSError, out: Path, argv: list[str]) -> str:
+    """The one-line error of a sweep whose results could not be written."""
+    where = err.filename or out
+    if not out.is_dir():
+        return f"writing {where}: {err.strerror}; the results folder {out} is gone."
+    try:
+        held = int(np.load(out / "samples.partial.npy", mmap_mode="r").shape[0])
+    except (OSError, ValueError):
+        held = 0
+    again = shlex.join(["pendax", *(a for a in argv if a not in ("--force", "--resume")),
+                        "--resume"])  # fmt: skip
+    return (
+        f"writing {where}: {err.strerror}. The {held} complete samples are in "
+        f"{out / 'samples.partial.npy'} (numpy.load reads it); once there is room, continue "
+        f"with: {again}"
+    )
 
 
 def _jsonable(x):

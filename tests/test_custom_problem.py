@@ -201,3 +201,64 @@ def test_bad_input_names_the_argument(pendulum, kwargs, match):
     base = dict(p=pendulum, controller=_controller(**GAINS), t1=T)
     with pytest.raises(ValueError, match=match):
         px.make_problem(**{**base, **kwargs})
+
+
+PROBLEM_FILE = """
+import sys
+sys.path.insert(0, {tests!r})
+import numpy as np
+import pendax as px
+from helpers import polygon_pendulum
+
+def problem(t1):
+    V = px.QuadraticLyapunov(3 * np.pi / 4, n=4, a1=2.0, a2=1.0, a12=0.8)
+    return px.make_problem(p=polygon_pendulum(c_hat=0.01, d_hat=0.001),
+                           controller=px.LyapunovController(V), t1=t1)
+
+def not_a_problem(t1):
+    return 3
+"""
+
+
+def test_pendax_tune_on_ones_own_pendulum(tmp_path, capsys):
+    """`pendax tune --problem FILE.py:NAME`: the polygon pendulum towards 3π/4, tuned from its
+    own controller's gains (a1 = 2, a12 = 0.8) over T = 0.75 s; the objective falls, the
+    report's before/after runs are of that pendulum (n = 4, its target), and a bad `--problem`
+    or an option it replaces is refused in one line."""
+    import json
+    from pathlib import Path
+
+    from pendax._cli import main
+
+    file = tmp_path / "mine.py"
+    file.write_text(PROBLEM_FILE.format(tests=str(Path(__file__).parent)))
+    out = tmp_path / "tune"
+    argv = ["tune", "--problem", f"{file}:problem", "--t1", str(T), "--quiet"]
+    assert main([*argv, "--steps", "3", "--out", str(out)]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["case"] == "own" and s["n"] == 4 and s["t1"] == T
+    assert {k: s["initial_gains"][k] for k in GAINS} == pytest.approx(GAINS, rel=1e-14)
+    J = [h["objective"] for h in json.loads((out / "history.json").read_text())]
+    assert len(J) == 4 and J[-1] < J[0], J
+    assert s["before"]["success"] and s["after"]["success"]
+    run = px.simulate(polygon_pendulum(c_hat=0.01, d_hat=0.001), _controller(**GAINS),
+                      px.static_equilibrium(polygon_pendulum(c_hat=0.01, d_hat=0.001)), t1=T)  # fmt: skip
+    assert s["before"]["terminal_error"] == pytest.approx(
+        float(np.linalg.norm(run.theta[-1] - TARGET)), rel=1e-6
+    )
+    assert (out / "before_after.png").stat().st_size > 10_000
+    capsys.readouterr()
+    for spec, message in (
+        (f"{tmp_path / 'none.py'}:problem", "no file"),
+        (f"{file}:nothere", "defines no function nothere"),
+        (f"{file}:not_a_problem", "must return a TuningProblem"),
+        (str(file), "expected FILE.py:NAME"),
+    ):
+        assert main(["tune", "--problem", spec, "--out", str(tmp_path / "x"), "--quiet"]) == 2
+        (line,) = capsys.readouterr().err.strip().splitlines()
+        assert message in line, line
+    assert main([*argv, "--objective", "robust", "--out", str(tmp_path / "r")]) == 2
+    assert "uncertain=True" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main([*argv, "--case", "ii", "--out", str(tmp_path / "y")])
+    assert "--case and --problem exclude each other" in capsys.readouterr().err
