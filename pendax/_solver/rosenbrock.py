@@ -555,9 +555,9 @@ def rosenbrock_stats(solver: AbstractRosenbrock, sol: diffrax.Solution) -> dict[
     (a `jax.jacfwd` with `n` tangents and a JVP in t for ∂f/∂t) and one LU factorisation, so
     all counts follow from `sol.stats`. A W-method (`ROS34PW2`) reuses Jacobians: its
     Jacobian count (and with it the RHS count) is read from the solver state, so solve with
-    `diffrax.SaveAt(..., solver_state=True)` (see `AbstractWMethod.work_stats`). Not
-    counted: the two `solver.func` calls diffrax makes to pick the initial step when
-    `dt0=None`.
+    `diffrax.SaveAt(..., solver_state=True)` (see `AbstractWMethod.work_stats`). With
+    diffrax 0.7.2, `dt0=None` adds no evaluation to pick the first step (measured with a
+    counting vector field: `tests/test_rosenbrock.py`).
 
     Returns a dict with `steps`, `steps_accepted`, `steps_rejected`, `rhs_evaluations`,
     `jacobian_evaluations`, `lu_factorisations` (JAX/NumPy integers, batched under `vmap`).
