@@ -95,7 +95,9 @@ def solve_nominal_dense(
 ) -> diffrax.Solution:  # fmt: skip
     """The nominal closed loop solved once with dense output (the sweep's reference run)."""
     theta0 = jnp.asarray(theta0, jnp.float64)
-    sol = _nominal_dense(NominalLoop(p, controller), theta0, t1, rtol, atol, max_steps)
+    f64 = lambda x: jnp.asarray(x, jnp.float64)  # traced: a new horizon or tolerance reuses it
+    sol = _nominal_dense(NominalLoop(p, controller), theta0, f64(t1), f64(rtol), f64(atol),
+                         max_steps)  # fmt: skip
     if not bool(sol.result == diffrax.RESULTS.successful):
         raise RuntimeError(
             f"The nominal solve of the sweep failed: {diffrax.RESULTS[sol.result]} "
@@ -119,25 +121,23 @@ ENVELOPE_POINTS = 201
 @dataclasses.dataclass(frozen=True)
 class _TrackOne:
     """One sample's tracking-error solve and its per-sample statistics (hashable: the compiled
-    chunk program is cached on it)."""
+    chunk program is cached on it). The horizon and tolerances come traced in `shared`, so a
+    new one does not compile a new program."""
 
-    t1: float
-    rtol: float
-    atol: float
     max_steps: int
     envelope_points: int = ENVELOPE_POINTS
 
     def __call__(self, shared, item):
-        nominal, p, controller, smc, theta_f = shared
+        nominal, p, controller, smc, theta_f, (t1, rtol, atol) = shared
         p_actual, e0, edot0 = item
         loop = TrackingErrorLoop(nominal, p, p_actual, controller, smc)
-        grid = jnp.linspace(0.0, self.t1, self.envelope_points)
+        grid = jnp.linspace(0.0, t1, self.envelope_points)
         saveat = diffrax.SaveAt(subs=[
             diffrax.SubSaveAt(steps=True, fn=loop.observe), diffrax.SubSaveAt(t1=True),
             diffrax.SubSaveAt(ts=grid, fn=loop.observe),
         ])  # fmt: skip
-        sol = solve_loop(loop, (e0, edot0), self.t1, saveat=saveat, rtol=self.rtol,
-                         atol=self.atol, dt0=ERROR_DT0, max_steps=self.max_steps)  # fmt: skip
+        sol = solve_loop(loop, (e0, edot0), t1, saveat=saveat, rtol=rtol, atol=atol,
+                         dt0=ERROR_DT0, max_steps=self.max_steps)  # fmt: skip
         ts, at_steps = sol.ts[0], sol.ys[0]
         filled = jnp.isfinite(ts)
         per = jnp.max(jnp.where(filled[:, None], at_steps, -jnp.inf), axis=0)
@@ -352,9 +352,9 @@ def _sweep(
     nominal = solve_nominal_dense(p, controller, theta0, t1, nominal_rtol, nominal_atol)
     mine = process_chunks(n_chunks)
     pcount = jax.process_count()
-    one = _TrackOne(float(t1), float(rtol), float(atol), int(max_steps), int(envelope_points))
-    run = device_map(one, tuple(devices))
-    shared = (nominal, p, controller, smc, theta_f)
+    run = device_map(_TrackOne(int(max_steps), int(envelope_points)), tuple(devices))
+    tol = tuple(jnp.asarray(x, jnp.float64) for x in (t1, rtol, atol))
+    shared = (nominal, p, controller, smc, theta_f, tol)
     times = np.linspace(0.0, float(t1), int(envelope_points))
 
     def compute(c):

@@ -63,3 +63,31 @@ def test_the_coupled_solve_takes_a_new_horizon_and_tolerance_without_compiling(m
     b = px.simulate_uncertain(p, p_actual, ctrl, smc, theta0, t1=0.25, rtol=1e-8, atol=1e-11)
     assert len(traces) == n_first
     assert a.t.shape == (31,) and b.t.shape == (26,) and bool(a.success) and bool(b.success)
+
+
+def test_a_sweep_takes_a_new_horizon_and_tolerance_without_compiling(monkeypatch):
+    """`pendax.sweep` passes t1, rtol and atol traced to its nominal solve and to its one
+    64-lane program: a new horizon or tolerance traces neither again, and each run is of its
+    own settings (its envelope grid ends at its t1; looser tolerances take fewer steps in all)."""
+    from pendax import _sweeps
+
+    case, model = px.paper_case("i", n=3), px.paper_uncertainty(3)
+    traces = []
+    inner = _sweeps.solve_loop
+
+    def counted(*args, **kwargs):
+        traces.append(1)
+        return inner(*args, **kwargs)
+
+    monkeypatch.setattr(_sweeps, "solve_loop", counted)
+    run = lambda **kw: px.sweep(case.p, case.controller, case.smc, case.theta0, model, 2, seed=1,
+                                **kw)  # fmt: skip
+    first = run(t1=0.5)
+    n_first = len(traces)  # the nominal and the tracking solve, or 0 if compiled already
+    assert n_first <= 2
+    longer, looser = run(t1=0.7), run(t1=0.5, rtol=1e-5, atol=1e-12)
+    assert len(traces) == n_first, "a new t1 / rtol / atol recompiled the sweep"
+    assert first.times[-1] == 0.5 and longer.times[-1] == 0.7
+    assert np.all(longer.stats["steps"] > first.stats["steps"])
+    assert looser.stats["steps"].sum() < first.stats["steps"].sum()  # 50 against 74
+    assert first.stats["success"].all() and longer.stats["success"].all()
