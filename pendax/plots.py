@@ -431,6 +431,14 @@ def plot_envelopes(result, title="Monte-Carlo sweep over time", path=None):
         (axes[2], "beta_required", result.beta, "β required by Eq. (53)",
          f"β used = {result.beta:g}"),
     ):  # fmt: skip
+        ax.axhline(ref, color="r", ls="--", label=ref_lab)
+        ax.set_yscale("log")
+        ax.set_xlabel("t (s)")
+        ax.set_ylabel(lab)
+        if not result.succeeded:  # nothing to band: the bounds alone, and why
+            ax.text(0.5, 0.5, "no successful sample", transform=ax.transAxes, ha="center")
+            ax.legend(fontsize=7)
+            continue
         t, med = result.envelope(key, 0.5)
         bands = [result.envelope(key, q)[1] for q in (0.9, 0.99, 1.0)]
         # an exact 0 (the error at t = 0) has no place on a log axis: a gap there
@@ -442,10 +450,6 @@ def plot_envelopes(result, title="Monte-Carlo sweep over time", path=None):
                             label=f"≤ {lab_q}")  # fmt: skip
             lower = upper
         ax.plot(t, pos(med), color="C0", lw=1.2, label="median")
-        ax.axhline(ref, color="r", ls="--", label=ref_lab)
-        ax.set_yscale("log")
-        ax.set_xlabel("t (s)")
-        ax.set_ylabel(lab)
         ax.legend(fontsize=7)
     fig.suptitle(f"{title}: {result.succeeded} successful samples of {result.samples}")
     fig.tight_layout()

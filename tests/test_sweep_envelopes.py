@@ -5,6 +5,7 @@ required(t) (streamed and in memory), and actual systems that start off the nomi
 import json
 import subprocess
 import sys
+import warnings
 
 import numpy as np
 import pytest
@@ -89,11 +90,27 @@ def test_a_streamed_sweep_draws_its_envelopes(paper, offset_start, tmp_path):
         fig = pl.plot_envelopes(r)
         axes = fig.axes
         assert len(axes) == 3 and all(ax.get_yscale() == "log" for ax in axes)
-        assert [ax.lines[-1].get_ydata()[0] for ax in axes] == [r.bound_e, r.bound_edot, r.beta]
+        assert [ax.lines[0].get_ydata()[0] for ax in axes] == [r.bound_e, r.bound_edot, r.beta]
         assert all(len(ax.collections) == 3 for ax in axes)  # 90, 99, 100 % bands
         pl.plt.close(fig)
     pl.plot_envelopes(st, path=tmp_path / "e.png")
     assert (tmp_path / "e.png").stat().st_size > 10_000
+    # a sweep where no sample succeeded: the bounds alone, and a word why (no band, no warning)
+    failed = _sweep_stats.SweepStats(st.bound_e, st.bound_edot, st.beta, st.eps)
+    one = np.ones(1)
+    failed.add(_sweep_stats.SweepChunk(
+        0, {}, {**{k: one for k in (*_sweep_stats.MAXIMA, *_sweep_stats.HISTOGRAMS)},
+                "success": np.zeros(1, bool), "within_bounds": np.zeros(1, bool)},
+        {k: np.ones((1, 5)) for k in _sweep_stats.ENVELOPES}, np.linspace(0.0, 1.0, 5),
+    ))  # fmt: skip
+    assert failed.summary()["envelopes"] is None
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        fig = pl.plot_envelopes(failed)
+        fig.canvas.draw()
+    assert all(not ax.collections and ax.texts[0].get_text() == "no successful sample"
+               for ax in fig.axes)  # fmt: skip
+    pl.plt.close(fig)
 
 
 def test_envelopes_in_the_summary_json_are_log_binned_within_a_bin(paper, offset_start):
