@@ -23,12 +23,12 @@ from ._harness import record
 NAME = "sweep"
 
 
-def _pendax_rate(px, case, model, chunk, samples, t1):
+def _pendax_rate(px, case, model, chunk, samples, t1, **extra):
     import jax
 
     from pendax._distributed import sweep_plan
 
-    kw = dict(t1=t1, chunk_size=chunk)
+    kw = dict(t1=t1, chunk_size=chunk, **extra)
     # compile on every device the timed run uses (a sweep of `chunk` samples fills only one)
     lanes, devices, _ = sweep_plan(samples, chunk, jax.local_device_count())
     warm = lanes * devices
@@ -68,6 +68,13 @@ def run(quick: bool) -> list[dict]:
         recs.append(record(NAME, f"pendax sweep, chunk {c} (1 device)", rate, "samples/s", quick=quick,
                            details=f"{samples} samples in {wall:.1f} s, all within Eq. (45): {ok}",
                            samples=samples, wall_s=wall, all_ok=ok))  # fmt: skip
+    # what the envelopes over time cost: the same sweep with a grid of 2 points (t = 0, t1)
+    c0 = chunks[0]
+    rate2, wall2, _ = _pendax_rate(px, case, model, c0, c0, t1, envelope_points=2)
+    recs.append(record(NAME, f"pendax sweep, chunk {c0}, envelope grid of 2 points (not 201)", rate2,
+                       "samples/s", baseline=f"chunk {c0}, 201 points (the default)",
+                       baseline_value=rates[c0], ratio=rate2 / rates[c0], quick=quick,
+                       details="the cost of recording the envelopes over time: ratio - 1"))  # fmt: skip
     # two forced host devices, same per-device chunk, in a child process
     c2 = chunks[-1] if quick else 64
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
