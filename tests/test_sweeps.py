@@ -304,7 +304,7 @@ def test_every_sweep_runs_one_program_width(small, monkeypatch):
 
     case, model = small
     widths = []
-    real = _distributed._vmapped(_sweeps._TrackOne(0.5, 1e-7, 1e-14, 20_000))
+    real = _distributed._vmapped(_sweeps._TrackOne(20_000))
 
     def spy(shared, batch):
         widths.append(jax.tree_util.tree_leaves(batch)[0].shape[0])
