@@ -32,25 +32,46 @@ r"""The series a sweep records at every time of its envelope grid, per sample: m
 bodies of $|e_{a,i}|$ and $|\dot e_{a,i}|$, and the right side of Eq. (53)."""
 
 
-class LogHistogram:
+class _LogGrid:
+    """A fixed log grid of `PER_DECADE` bins per decade over [10^LOW, 10^HIGH] (values beyond
+    clamp to the end bins), shared by `LogHistogram` and `LogEnvelope`."""
+
+    PER_DECADE: int
+    LOW: int
+    HIGH: int
+
+    @property
+    def _bins(self) -> int:
+        return (self.HIGH - self.LOW) * self.PER_DECADE
+
+    def _bin(self, x):
+        e = np.log10(np.clip(x, 10.0**self.LOW, 10.0**self.HIGH))
+        return np.minimum(((e - self.LOW) * self.PER_DECADE).astype(np.int64), self._bins - 1)
+
+    def edge(self, k):
+        """The lower edge of grid bin `k`."""
+        return 10.0 ** (self.LOW + np.asarray(k) / self.PER_DECADE)
+
+    def quantile(self, q: float):
+        """NumPy's (linear) quantile with each value replaced by the upper edge of its bin: at or
+        above the exact quantile by at most one bin; q = 1 gives the exact max."""
+        h = (self.count - 1) * q
+        lo, hi = self._value(math.floor(h)), self._value(math.ceil(h))
+        return lo + (h - math.floor(h)) * (hi - lo)
+
+
+class LogHistogram(_LogGrid):
     """Counts of values on a fixed log grid, `PER_DECADE` bins per decade over [1e-300, 1e300]
     (values beyond clamp to the end bins, NaN counts as +inf), with the exact min and max:
-    accumulated chunk by chunk (`add`), the same whatever the chunking."""
+    accumulated chunk by chunk (`add`), the same whatever the chunking. `quantile` is at most
+    one bin (2.3 %) above the exact one."""
 
     PER_DECADE = 100
     LOW, HIGH = -300, 300
 
     def __init__(self):
-        self.counts = np.zeros((self.HIGH - self.LOW) * self.PER_DECADE, np.int64)
+        self.counts = np.zeros(self._bins, np.int64)
         self.min, self.max = math.inf, -math.inf
-
-    def _bin(self, x):
-        e = np.log10(np.clip(x, 10.0**self.LOW, 10.0**self.HIGH))
-        return np.minimum(((e - self.LOW) * self.PER_DECADE).astype(np.int64), len(self.counts) - 1)
-
-    def edge(self, k):
-        """The lower edge of grid bin `k`."""
-        return 10.0 ** (self.LOW + np.asarray(k) / self.PER_DECADE)
 
     def add(self, x) -> None:
         x = np.asarray(x, np.float64)
@@ -68,13 +89,6 @@ class LogHistogram:
         k = int(np.searchsorted(np.cumsum(self.counts), rank + 1))
         return min(float(self.edge(k + 1)), self.max)
 
-    def quantile(self, q: float) -> float:
-        """NumPy's (linear) quantile with each value replaced by the upper edge of its bin: at or
-        above the exact quantile by at most one bin (2.3 %); q = 1 gives the exact max."""
-        h = (self.count - 1) * q
-        lo, hi = self._value(math.floor(h)), self._value(math.ceil(h))
-        return lo + (h - math.floor(h)) * (hi - lo)
-
     def coarse(self, lo: float, hi: float, bins: int = 39) -> tuple[np.ndarray, np.ndarray]:
         """`(edges, counts)` over [lo, hi] in at most `bins` bins, each a run of whole grid bins
         (exact counts of what falls in them)."""
@@ -83,20 +97,19 @@ class LogHistogram:
         return self.edge(np.append(starts, b)), np.add.reduceat(self.counts[a:b], starts - a)
 
 
-class LogEnvelope:
+class LogEnvelope(_LogGrid):
     """The distribution over samples of a series on a fixed time grid `times`: at each time,
     counts on a log grid of `PER_DECADE` bins per decade over [1e-30, 1e10] (values beyond clamp
     to the end bins, NaN counts as +inf), with the exact maximum; accumulated chunk by chunk
-    (`add`), the same whatever the chunking, in memory independent of the sample count."""
+    (`add`), the same whatever the chunking, in memory independent of the sample count.
+    `quantile` gives one value a time, at most one bin (12 %) above the exact one."""
 
     PER_DECADE = 20
     LOW, HIGH = -30, 10
 
     def __init__(self, times):
         self.times = np.asarray(times, np.float64)
-        self.counts = np.zeros(
-            (len(self.times), (self.HIGH - self.LOW) * self.PER_DECADE), np.int64
-        )
+        self.counts = np.zeros((len(self.times), self._bins), np.int64)
         self.max = np.full(len(self.times), -np.inf)
 
     @property
@@ -109,23 +122,13 @@ class LogEnvelope:
         if not len(x):
             return
         x = np.where(np.isnan(x), np.inf, x)
-        e = np.log10(np.clip(x, 10.0**self.LOW, 10.0**self.HIGH))
-        k = np.minimum(
-            ((e - self.LOW) * self.PER_DECADE).astype(np.int64), self.counts.shape[1] - 1
-        )
+        k = self._bin(x)
         np.add.at(self.counts, (np.broadcast_to(np.arange(len(self.times)), k.shape), k), 1)
         self.max = np.maximum(self.max, x.max(axis=0))
 
     def _value(self, rank: int) -> np.ndarray:
         k = np.argmax(np.cumsum(self.counts, axis=1) >= rank + 1, axis=1)
-        return np.minimum(10.0 ** (self.LOW + (k + 1) / self.PER_DECADE), self.max)
-
-    def quantile(self, q: float) -> np.ndarray:
-        """At each time, NumPy's (linear) quantile with each value replaced by the upper edge of
-        its bin: at or above the exact one by at most one bin (12 %); q = 1 gives the exact max."""
-        h = (self.count - 1) * q
-        lo, hi = self._value(math.floor(h)), self._value(math.ceil(h))
-        return lo + (h - math.floor(h)) * (hi - lo)
+        return np.minimum(self.edge(k + 1), self.max)
 
 
 def _bands(times, quantile) -> dict:
