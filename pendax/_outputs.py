@@ -26,7 +26,8 @@ import numpy as np
 from ._version import __version__
 
 __all__ = [
-    "MANIFEST", "prepare_folder", "write_atomic", "write_json", "stream_records", "run_metadata",
+    "MANIFEST", "prepare_folder", "write_atomic", "write_json", "stream_records", "partial_path",
+    "run_metadata",
 ]  # fmt: skip
 
 MANIFEST = ".pendax-files.json"
@@ -116,14 +117,20 @@ def _unrecord(root: Path, path: Path) -> None:
         os.replace(tmp, root / MANIFEST)
 
 
-def _partial(path: Path) -> Path:
+def partial_path(path: str | os.PathLike) -> Path:
+    """Where `stream_records` grows `path` while it is written: `<stem>.partial<suffix>`."""
+    path = Path(path)
     return path.with_name(f"{path.stem}.partial{path.suffix}")
+
+
+def _header_text(dtype: np.dtype, rows: int) -> bytes:
+    d = {"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False, "shape": (rows,)}
+    return repr(d).encode("latin1")
 
 
 def _npy_header(dtype: np.dtype, rows: int, size: int) -> bytes:
     """A `.npy` (format 1.0) header of `rows` records of `dtype`, padded to `size` bytes."""
-    d = {"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False, "shape": (rows,)}
-    text = repr(d).encode("latin1")
+    text = _header_text(dtype, rows)
     if len(text) + 11 > size:
         raise ValueError(f"npy header of {len(text)} bytes does not fit in {size}.")
     return b"\x93NUMPY\x01\x00" + (size - 10).to_bytes(2, "little") + text.ljust(size - 11) + b"\n"
@@ -145,7 +152,7 @@ def stream_records(
     """
     path = Path(path)
     root = Path(root) if root is not None else path.parent
-    part = _partial(path)
+    part = partial_path(path)
     if keep and keep == length and path.exists() and not part.exists():
         yield lambda rows: None  # finished before: nothing to write
         return
@@ -169,9 +176,8 @@ def stream_records(
             nonlocal done, dtype, offset
             if dtype is None:
                 dtype = rows.dtype
-                full = np.lib.format.dtype_to_descr(dtype)
-                offset = 64 * ((len(repr({"descr": full, "fortran_order": False,
-                                          "shape": (length,)})) + 11) // 64 + 1)  # fmt: skip
+                # room for the header of all `length` rows, so it is rewritten in place
+                offset = 64 * ((len(_header_text(dtype, length)) + 11) // 64 + 1)
                 fh.write(_npy_header(dtype, 0, offset))
             if rows.dtype != dtype or done + len(rows) > length:
                 raise ValueError(f"{path.name}: rows of {rows.dtype} after {done} rows of "

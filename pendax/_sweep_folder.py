@@ -25,7 +25,7 @@ import numpy as np
 from jax.experimental import multihost_utils
 
 from ._cache import _environment
-from ._outputs import _manifest, _unrecord, prepare_folder, write_atomic
+from ._outputs import _manifest, _unrecord, partial_path, prepare_folder, write_atomic
 from ._sweep_stats import SweepStats
 
 __all__ = ["RESUME", "CHECKPOINT", "start", "resume", "save_checkpoint", "finish", "share",
@@ -114,15 +114,16 @@ def write_failed(err: OSError, out: Path, argv: list[str]) -> str:
     where = err.filename or out
     if not out.is_dir():
         return f"writing {where}: {err.strerror}; the results folder {out} is gone."
+    part = partial_path(out / "samples.npy")
     try:
-        held = int(np.load(out / "samples.partial.npy", mmap_mode="r").shape[0])
+        held = int(np.load(part, mmap_mode="r").shape[0])
     except (OSError, ValueError):
         held = 0
     again = shlex.join(["pendax", *(a for a in argv if a not in ("--force", "--resume")),
                         "--resume"])  # fmt: skip
     return (
         f"writing {where}: {err.strerror}. The {held} complete samples are in "
-        f"{out / 'samples.partial.npy'} (numpy.load reads it); once there is room, continue "
+        f"{part} (numpy.load reads it); once there is room, continue "
         f"with: {again}"
     )
 
