@@ -216,8 +216,8 @@ def _sweep(args) -> int:
         worst = summary["worst_sample"]  # None if no sample succeeded
         if worst is not None:
             w = worst["index"]
-            pa = model.actual(case.p, {k: np.asarray(worst[k]) for k in model.dists})
-            a0, ad0 = model.start({k: np.asarray(worst[k]) for k in model.dists}, case.theta0)
+            values = {k: np.asarray(worst[k]) for k in model.dists}
+            pa, (a0, ad0) = model.actual(case.p, values), model.start(values, case.theta0)
             u = px.simulate_uncertain(case.p, pa, case.controller, case.smc, case.theta0,
                                       t1=args.t1, theta_a0=a0, thetadot_a0=ad0)  # fmt: skip
             write_atomic(out / "worst_sample_tracking.png", lambda tmp: pl.plot_tracking(

@@ -133,8 +133,9 @@ def run_tuning_report(
     if problem is None:
         prob = make_problem(case, n, t1, uncertain=uncertain, samples=samples, rtol=rtol,
                             atol=atol)  # fmt: skip
-        p_actual = paper_case(case, n=n).p_actual  # the paper's densities, as in Sect. 4.2
-        theta_final, label, n = paper_case(case, n=n).theta_final, case, n
+        pc = paper_case(case, n=n)
+        p_actual = pc.p_actual  # the paper's densities, as in Sect. 4.2
+        theta_final, label = pc.theta_final, case
     else:
         if not isinstance(problem, TuningProblem):
             raise ValueError(f"problem: must be a TuningProblem (from make_problem), got "
