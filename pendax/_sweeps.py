@@ -10,7 +10,9 @@ Integrating the small error state keeps its ~1e-10 digits, which the actual stat
 $\theta_a \approx 3$ rad at rtol 1e-7 would lose (measured: 3e-8 of spurious error); the nominal
 is fixed, so the error formulation's failure in a *coupled* solve does not arise. Per-sample
 numbers agree with the coupled `simulate_uncertain` (max |e_a| 1.50303e-10 vs 1.50306e-10 on
-one sample) and are taken at every accepted step of the error solve (`TrackingErrorLoop.observe`).
+one sample) and are taken at every accepted step of the error solve (`TrackingErrorLoop.observe`),
+reduced in the solver state as the solve goes (`pendax._solver.recording.Recording`: under
+`vmap`, diffrax's save buffers were copied at every step, 3/4 of a chunk's time).
 
 **Scale-out** (`pendax._distributed`): samples run in fixed-size chunks, each chunk split over
 the local devices, every device running the same compiled `vmap` program, and across processes
@@ -69,7 +71,10 @@ from ._distributed import (
 )
 from ._pendulum import Pendulum
 from ._simulate import _check_controller, _check_tolerances, _state_vector
+from ._solver import Rodas5P
+from ._solver.recording import Recording
 from ._sweep_stats import (
+    ENVELOPES,
     FAILED_KEPT,
     HISTOGRAMS,
     MAXIMA,
@@ -114,6 +119,8 @@ def _nominal_dense(loop, theta0, t1, rtol, atol, max_steps):
     )  # fmt: skip
 
 
+# the TRACKING_STATS that the ENVELOPES follow over time
+_SERIES = dict(abs_e="max_abs_e", abs_edot="max_abs_edot", beta_required="beta_required")
 ENVELOPE_POINTS = 201
 """The times of a sweep's envelope grid (`numpy.linspace(0, t1, ENVELOPE_POINTS)`)."""
 
@@ -131,30 +138,35 @@ class _TrackOne:
         nominal, p, controller, smc, theta_f, (t1, rtol, atol) = shared
         p_actual, e0, edot0 = item
         loop = TrackingErrorLoop(nominal, p, p_actual, controller, smc)
+        observe = lambda t, y: loop.observe(t, y, None)
+
+        def fold(acc, t, y):  # at every accepted step: the maxima, and bounds_time's bookkeeping
+            top, since, was_out = acc
+            v = observe(t, y)
+            out = ~((v[0] <= smc.bound_e) & (v[1] <= smc.bound_edot))  # NaN is out
+            return jnp.maximum(top, v), jnp.where(out | was_out, t, since), out
+
+        acc0 = (jnp.full(len(TRACKING_STATS), -jnp.inf), jnp.zeros(()), jnp.zeros((), bool))
         grid = jnp.linspace(0.0, t1, self.envelope_points)
-        saveat = diffrax.SaveAt(subs=[
-            diffrax.SubSaveAt(steps=True, fn=loop.observe), diffrax.SubSaveAt(t1=True),
-            diffrax.SubSaveAt(ts=grid, fn=loop.observe),
-        ])  # fmt: skip
-        sol = solve_loop(loop, (e0, edot0), t1, saveat=saveat, rtol=rtol, atol=atol,
-                         dt0=ERROR_DT0, max_steps=self.max_steps)  # fmt: skip
-        ts, at_steps = sol.ts[0], sol.ys[0]
-        filled = jnp.isfinite(ts)
-        per = jnp.max(jnp.where(filled[:, None], at_steps, -jnp.inf), axis=0)
-        theta_T = sol.ys[1][0][-1] + nominal.ys[0][-1]
-        out = {k: per[i] for i, k in enumerate(TRACKING_STATS)}
+        solver = Recording(Rodas5P(), fold, acc0, grid)
+        sol = solve_loop(loop, (e0, edot0), t1, solver=solver, rtol=rtol, atol=atol,
+                         saveat=diffrax.SaveAt(t1=True, solver_state=True), dt0=ERROR_DT0,
+                         max_steps=self.max_steps)  # fmt: skip
+        rec = sol.solver_state
+        top, since, _ = rec.acc
+        theta_T = sol.ys[0][-1] + nominal.ys[0][-1]
+        out = {k: top[i] for i, k in enumerate(TRACKING_STATS)}
         out["final_error"] = jnp.max(jnp.abs(theta_T - theta_f))
         out["success"] = sol.result == diffrax.RESULTS.successful
         out["steps"] = sol.stats["num_steps"]
-        # from which accepted step on the Eq. (45) bounds hold (NaN exceeds): 0 if at every one
-        inside = (at_steps[:, 0] <= smc.bound_e) & (at_steps[:, 1] <= smc.bound_edot)
-        last = jnp.max(jnp.where(filled & ~inside, jnp.arange(len(ts)), -1))
-        after = jnp.minimum(last + 1, jnp.sum(filled) - 1)
-        out["bounds_time"] = jnp.where(last < 0, 0.0, ts[jnp.maximum(after, 0)])
+        # the first accepted step after the last one at which an Eq. (45) bound is exceeded
+        # (the last step if that is it; 0 if none is)
+        out["bounds_time"] = since
         out["on_nominal"] = jnp.all(e0 == 0) & jnp.all(edot0 == 0)
-        env = sol.ys[2]
-        for i, k in ((0, "abs_e"), (1, "abs_edot"), (4, "beta_required")):
-            out[f"series_{k}"] = env[:, i]
+        unreached = jnp.isinf(rec.on_grid[0][:, 0])[:, None]  # inf, as SubSaveAt(ts=) leaves
+        on_grid = jnp.where(unreached, jnp.inf, jax.vmap(observe)(grid, rec.on_grid))
+        for k in ENVELOPES:
+            out[f"series_{k}"] = on_grid[:, TRACKING_STATS.index(_SERIES[k])]
         return out
 
 

@@ -490,3 +490,33 @@ def test_a_sample_does_not_depend_on_its_lane_in_the_paper_setting():
     assert a.stats["success"].all()
     for k in KEYS:
         np.testing.assert_array_equal(np.roll(b.stats[k], -5), a.stats[k], err_msg=k)
+
+
+def test_recording_gives_diffrax_saveat_numbers_in_the_paper_setting():
+    """The sweep's per-sample solve (`Recording`: maxima and bounds_time folded at accepted
+    steps, the envelope grid read off each step's dense output) against the readable route
+    through `diffrax.SubSaveAt(steps=..., ts=...)` (`benchmarks._saveat_sweep`), on the
+    paper's system through t* (n = 10, 25 s), 64 lanes, half of them started off the nominal
+    state (Remark 5: bounds_time > 0): every per-sample statistic bit for bit, the envelopes
+    to round-off (measured: 1.8e-13 relative in β, its largest eigenvalue taken otherwise)."""
+    from benchmarks._saveat_sweep import SaveAtTrackOne
+    from pendax._distributed import device_map
+
+    case = px.paper_case("i")
+    p, n = case.p, case.p.n
+    nominal = px.solve_nominal_dense(p, case.controller, case.theta0, 25.0, 1e-10, 1e-12)
+    _, acts = px.paper_uncertainty(n).sample(px_key(11), p, 64)
+    e0 = jnp.where(jnp.arange(64)[:, None] % 2 == 0, 0.0, 3e-5) * jnp.ones((64, n))
+    tol = tuple(jnp.asarray(x, jnp.float64) for x in (25.0, 1e-7, 1e-14))
+    shared = (nominal, p, case.controller, case.smc, case.controller.V.theta_f * jnp.ones(n), tol)
+    batch = (acts, e0, jnp.zeros((64, n)))
+    dev = tuple(jax.local_devices()[:1])
+    new = device_map(_sweeps._TrackOne(20_000), dev)(shared, batch)
+    ref = device_map(SaveAtTrackOne(20_000), dev)(shared, batch)
+    assert np.asarray(new["success"]).all()
+    assert 0 < np.count_nonzero(np.asarray(new["bounds_time"])) <= 32
+    for k in ref:
+        if k.startswith("series_"):
+            np.testing.assert_allclose(new[k], ref[k], rtol=1e-12, atol=0, err_msg=k)
+        else:
+            np.testing.assert_array_equal(new[k], ref[k], err_msg=k)
