@@ -117,15 +117,15 @@ class TuningProblem(eqx.Module):
     theta_f: Float[Array, " n"]
     ts: Float[Array, " T"]
     delta: Float[Array, ""]
-    t1: float = eqx.field(static=True)
+    t1: Float[Array, ""]
+    rtol: Float[Array, ""]
+    atol: Float[Array, ""]
+    error_rtol: Float[Array, ""]
+    error_atol: Float[Array, ""]
+    dt0: Float[Array, ""]
     uncertain: bool = eqx.field(static=True)
     batched: bool = eqx.field(static=True)
-    rtol: float = eqx.field(static=True)
-    atol: float = eqx.field(static=True)
-    error_rtol: float = eqx.field(static=True)
-    error_atol: float = eqx.field(static=True)
     max_steps: int = eqx.field(static=True)
-    dt0: float = eqx.field(static=True)
     mode: str = eqx.field(static=True)
     kappa_peak: float = eqx.field(static=True)
     kappa_singular: float = eqx.field(static=True)
@@ -276,22 +276,23 @@ def make_problem(
         p_actual = None
     if delta is None:  # the controller's guard; with none, the default one's (as the paper's)
         delta = DEFAULT_DELTA if controller is None else controller.delta
-    return TuningProblem(
+    f64 = lambda x: jnp.asarray(x, jnp.float64)  # traced: a new horizon or tolerance reuses
+    return TuningProblem(  # the compiled objective
         p=p,
         p_actual=p_actual,
         theta0=theta0,
         theta_f=theta_f,
         ts=jnp.linspace(0.0, t1, n_save),
         delta=jnp.asarray(delta, jnp.float64),
-        t1=float(t1),
+        t1=f64(t1),
+        rtol=f64(TUNE_RTOL if rtol is None else rtol),
+        atol=f64(TUNE_ATOL if atol is None else atol),
+        error_rtol=f64(TUNE_ERROR_RTOL if error_rtol is None else error_rtol),
+        error_atol=f64(TUNE_ERROR_ATOL if error_atol is None else error_atol),
+        dt0=f64(1e-4 if dt0 is None else dt0),
         uncertain=bool(uncertain),
         batched=batched,
-        rtol=float(TUNE_RTOL if rtol is None else rtol),
-        atol=float(TUNE_ATOL if atol is None else atol),
-        error_rtol=float(TUNE_ERROR_RTOL if error_rtol is None else error_rtol),
-        error_atol=float(TUNE_ERROR_ATOL if error_atol is None else error_atol),
         max_steps=int(max_steps),
-        dt0=float(1e-4 if dt0 is None else dt0),
         mode=mode,
         kappa_peak=float(kappa_peak),
         kappa_singular=float(kappa_singular),

@@ -147,7 +147,7 @@ def run_tuning_report(
                 f"certain{'' if uncertain else ' (nominal)'}; build the problem with "
                 f"make_problem(..., {need})."
             )
-        prob, t1, n, label = problem, problem.t1, problem.p.n, "own"
+        prob, t1, n, label = problem, float(problem.t1), problem.p.n, "own"
         p_actual = problem.p_actual
         if problem.batched:
             p_actual = jax.tree_util.tree_map(lambda x: x[0], p_actual)

@@ -54,8 +54,8 @@ def test_the_problem_is_the_users(problem, pendulum):
     np.testing.assert_array_equal(problem.theta_f, np.full(4, TARGET))
     np.testing.assert_array_equal(problem.theta0, px.static_equilibrium(pendulum))
     assert start_gains(problem) == GAINS
-    assert problem.controller is not None and problem.t1 == T
-    assert (problem.rtol, problem.atol) == (TUNE_RTOL, TUNE_ATOL)
+    assert problem.controller is not None and float(problem.t1) == T
+    assert (float(problem.rtol), float(problem.atol)) == (TUNE_RTOL, TUNE_ATOL)
     # the same problem with the target given explicitly (and the controller's agreeing)
     same = px.make_problem(p=pendulum, theta_f=TARGET, controller=_controller(**GAINS), t1=T)
     np.testing.assert_array_equal(same.theta_f, problem.theta_f)

@@ -91,3 +91,32 @@ def test_a_sweep_takes_a_new_horizon_and_tolerance_without_compiling(monkeypatch
     assert np.all(longer.stats["steps"] > first.stats["steps"])
     assert looser.stats["steps"].sum() < first.stats["steps"].sum()  # 50 against 74
     assert first.stats["success"].all() and longer.stats["success"].all()
+
+
+def test_a_tuning_objective_takes_a_new_horizon_and_tolerance_without_compiling(monkeypatch):
+    """`make_problem` keeps t1, the tolerances and dt0 as arrays of the problem (its save grid
+    has `n_save` points whatever t1): `value_and_grad` on one's own pendulum over another
+    horizon or tolerance traces nothing again, and each value is of its own settings."""
+    from pendax import _objectives
+
+    p, ctrl, theta0 = _own()
+    traces = []
+    inner = _objectives.solve_loop
+
+    def counted(*args, **kwargs):
+        traces.append(1)
+        return inner(*args, **kwargs)
+
+    monkeypatch.setattr(_objectives, "solve_loop", counted)
+    z = px.GainMap().to_z({"a1": 2.0, "a2": 1.0, "a12": 0.8})
+    make = lambda **kw: px.make_problem(p=p, controller=ctrl, theta0=theta0, **kw)
+    vg = lambda problem: px.value_and_grad(problem, {"effort": 1.0})(z)
+    (v1, _), g1 = vg(make(t1=0.5))
+    n_first = len(traces)  # 1, or 0 where another test compiled this objective already
+    assert n_first <= 1
+    (v2, _), _ = vg(make(t1=0.6))
+    (v3, aux3), _ = vg(make(t1=0.5, rtol=1e-9, atol=1e-11, dt0=1e-5))
+    assert len(traces) == n_first, "a new t1 / rtol / atol / dt0 recompiled the objective"
+    assert float(v2) > float(v1)  # more effort over a longer horizon
+    assert abs(float(v3) / float(v1) - 1) < 1e-5 and bool(aux3["ok"])
+    assert np.isfinite(float(g1["a12"]))
