@@ -234,14 +234,13 @@ def _cut(ts, ys, k):
     return jax.tree.map(lambda a: jnp.asarray(np.asarray(a)[:k]), (ts, ys))
 
 
-def _check_tolerances(rtol, atol, t1, dt0=None):
-    for name, v in (("rtol", rtol), ("atol", atol)):
+def _check_tolerances(rtol, atol, t1, dt0=None, dtmax=None):
+    for name, v in (("rtol", rtol), ("atol", atol), ("t1", t1)):
         if not (np.isfinite(v) and v > 0):
             raise ValueError(f"{name}: must be positive, got {v}.")
-    if not (np.isfinite(t1) and t1 > 0):
-        raise ValueError(f"t1: must be positive, got {t1}.")
-    if dt0 is not None and not (np.isfinite(dt0) and dt0 > 0):
-        raise ValueError(f"dt0: must be positive (or None), got {dt0}.")
+    for name, v in (("dt0", dt0), ("dtmax", dtmax)):
+        if v is not None and not (np.isfinite(v) and v > 0):
+            raise ValueError(f"{name}: must be positive (or None), got {v}.")
 
 
 def _default_ts(t1: float, dt_save: float) -> np.ndarray:
@@ -378,12 +377,10 @@ def simulate(
 
     **Returns:** a `NominalResult`.
     """
-    _check_tolerances(rtol, atol, t1, dt0)
+    _check_tolerances(rtol, atol, t1, dt0, dtmax)
     theta0 = _state_vector("theta0", theta0, p.n)
     thetadot0 = _state_vector("thetadot0", thetadot0, p.n, jnp.zeros(p.n))
     solver = Rodas5P() if solver is None else solver
-    if dtmax is not None and not (np.isfinite(dtmax) and dtmax > 0):
-        raise ValueError(f"dtmax: must be positive (or None), got {dtmax}.")
     ss = stepsize_controller or _pid(rtol, atol, dtmax)
     _check_controller(p, controller, free=True)
     free = controller is None

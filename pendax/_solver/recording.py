@@ -77,9 +77,13 @@ class Recording(diffrax.AbstractAdaptiveSolver):
         )
         acc = self.fold(solver_state.acc, t1, y1)
         interp = self.solver.interpolation_cls(t0=t0, t1=t1, **dense_info)
-        # every grid time in this step, at once: a loop over them would, under `vmap`, run as
-        # often as the lane with the most of them in its step, at every step
-        inside = (self.grid >= t0) & (self.grid <= t1)
+        # every grid time of this step, at once (a loop over them would, under `vmap`, run as
+        # often as the lane with the most of them in its step, at every step); a time is
+        # taken by the first step that reaches it, as diffrax saves it: t0 only when unwritten
+        fresh = jnp.isinf(
+            jax.tree.leaves(solver_state.on_grid)[0].reshape(self.grid.shape[0], -1)[:, 0]
+        )
+        inside = (self.grid <= t1) & ((self.grid > t0) | fresh)
         at_grid = jax.vmap(interp.evaluate)(jnp.clip(self.grid, t0, t1))
         where = lambda new, old: jnp.where(inside.reshape((-1,) + (1,) * (new.ndim - 1)), new, old)
         on_grid = jax.tree.map(where, at_grid, solver_state.on_grid)
