@@ -11,10 +11,12 @@ call).
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -48,11 +50,85 @@ def _child(chunk: int, samples: int, t1: float) -> None:
     print("RESULT " + json.dumps({"rate": rate, "wall": wall, "devices": s["devices"]}))
 
 
+def _program_rates(px, case, model, reps: int) -> dict:
+    """The sweep's 64-lane per-sample program (`_TrackOne`, `Recording`) and the same program
+    through diffrax's `SaveAt` (`_saveat_sweep`, the route before it), interleaved in this
+    process, best of `reps`; also each one's flops per lane and step (XLA's cost analysis of
+    one solver step)."""
+    import jax
+    import jax.numpy as jnp
+
+    from pendax import _sweeps
+    from pendax._distributed import LANES, device_map
+
+    from ._saveat_sweep import SaveAtTrackOne
+
+    p, n, t1 = case.p, case.p.n, 25.0
+    nominal = px.solve_nominal_dense(p, case.controller, case.theta0, t1, 1e-10, 1e-12)
+    _, acts = model.sample(jax.random.PRNGKey(2), p, LANES)
+    tol = tuple(jnp.asarray(x, jnp.float64) for x in (t1, 1e-7, 1e-14))
+    shared = (nominal, p, case.controller, case.smc, case.controller.V.theta_f * jnp.ones(n), tol)
+    batch = (acts, jnp.zeros((LANES, n)), jnp.zeros((LANES, n)))
+    dev = tuple(jax.local_devices()[:1])
+    runs = {"recording": device_map(_sweeps._TrackOne(20_000), dev),
+            "saveat": device_map(SaveAtTrackOne(20_000), dev)}  # fmt: skip
+    out = {k: r(shared, batch) for k, r in runs.items()}  # compile
+    best = dict.fromkeys(runs, math.inf)
+    for _ in range(reps):
+        for k, r in runs.items():
+            t0 = time.perf_counter()
+            r(shared, batch)
+            best[k] = min(best[k], time.perf_counter() - t0)
+    steps = float(np.mean(out["recording"]["steps"]))
+    return dict(rates={k: LANES / w for k, w in best.items()}, steps=steps,
+                flops_per_step=_step_flops(case, nominal, acts), lanes=LANES)  # fmt: skip
+
+
+def _step_flops(case, nominal, acts) -> float:
+    """Flops of one Rodas5P step of the tracking-error solve per lane (XLA's cost analysis
+    of the 64-lane step: 8 stages, the Jacobian, the LU and its solves)."""
+    import diffrax
+    import jax
+    import jax.numpy as jnp
+
+    from pendax._closed_loop import TrackingErrorLoop
+    from pendax.solvers import Rodas5P
+
+    n = case.p.n
+
+    def step(pa, y):
+        loop = TrackingErrorLoop(nominal, case.p, pa, case.controller, case.smc)
+        term = diffrax.ODETerm(loop)
+        return Rodas5P().step(term, 1.0, 1.1, y, None, None, False)[0]
+
+    y = (jnp.full((64, n), 1e-9), jnp.zeros((64, n)))
+    cost = jax.jit(jax.vmap(step)).lower(acts, y).compile().cost_analysis()
+    cost = cost[0] if isinstance(cost, list) else cost
+    return float(cost.get("flops", float("nan"))) / 64
+
+
+def _cli_sweep(samples: int, t1: float) -> tuple[float, dict]:
+    """`pendax sweep --samples N` as a user runs it, compile included (a fresh process, its
+    compilation cache off): the wall time and the summary."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        env = {**os.environ, "PENDAX_NO_CACHE": "1"}
+        cmd = [sys.executable, "-m", "pendax._cli", "sweep", "--samples", str(samples), "--t1",
+               str(t1), "--out", tmp, "--no-figures"]  # fmt: skip
+        t0 = time.perf_counter()
+        subprocess.run(cmd, env=env, check=True, capture_output=True, timeout=7200)
+        wall = time.perf_counter() - t0
+        summary = json.loads((Path(tmp) / "summary.json").read_text())
+    return wall, summary
+
+
 def run(quick: bool) -> list[dict]:
     import pendax as px
 
     from .baselines import numpy_model as nm
     from .baselines import scipy_baselines as sb
+    from .bench_kernel import _peak_gflops
 
     t1 = 2.0 if quick else 25.0
     chunks = [64] if quick else [64, 256, 1024]
@@ -66,8 +142,27 @@ def run(quick: bool) -> list[dict]:
         rates[c] = rate
         ok = s["succeeded"] == s["samples"] and s["within_bounds_fraction"] == 1.0
         recs.append(record(NAME, f"pendax sweep, chunk {c} (1 device)", rate, "samples/s", quick=quick,
-                           details=f"{samples} samples in {wall:.1f} s, all within Eq. (45): {ok}",
+                           details=f"{samples} samples in {wall:.1f} s (the nominal solve included), "
+                                   f"all within Eq. (45): {ok}",
                            samples=samples, wall_s=wall, all_ok=ok))  # fmt: skip
+    # the per-sample program alone, against diffrax's SaveAt route, in this process
+    pr = _program_rates(px, case, model, 2 if quick else 5)
+    new, old = pr["rates"]["recording"], pr["rates"]["saveat"]
+    recs.append(record(NAME, "the 64-lane per-sample program, case (i) over 25 s (Recording)", new,
+                       "samples/s", baseline="the same program through diffrax SaveAt(steps, ts)",
+                       baseline_value=old, ratio=new / old, quick=quick, headline=True,
+                       details=f"best of interleaved runs; {pr['steps']:.1f} steps a sample; "
+                               "per-sample numbers identical (tests/test_sweeps.py)"))  # fmt: skip
+    peak = _peak_gflops(1024 if quick else 2048, 3)
+    per_sample = pr["flops_per_step"] * pr["steps"]
+    achieved = per_sample * new / 1e9
+    recs.append(record(NAME, "per-sample work of the tracking-error solve, case (i)", per_sample / 1e6,
+                       "Mflop", baseline="float64 matmul peak (GFLOP/s)", baseline_value=peak,
+                       ratio=achieved / peak, quick=quick,
+                       details=f"{pr['flops_per_step']:.3g} flops a lane and Rodas5P step (XLA cost "
+                               f"analysis) × {pr['steps']:.1f} steps; at {new:.0f} samples/s "
+                               f"{achieved:.2f} GFLOP/s, {achieved / peak * 100:.2g} % of peak "
+                               "(ratio = fraction of peak)"))  # fmt: skip
     # what the envelopes over time cost: the same sweep with a grid of 2 points (t = 0, t1)
     c0 = chunks[0]
     rate2, wall2, _ = _pendax_rate(px, case, model, c0, c0, t1, envelope_points=2)
@@ -75,6 +170,15 @@ def run(quick: bool) -> list[dict]:
                        "samples/s", baseline=f"chunk {c0}, 201 points (the default)",
                        baseline_value=rates[c0], ratio=rate2 / rates[c0], quick=quick,
                        details="the cost of recording the envelopes over time: ratio - 1"))  # fmt: skip
+    # from the command line, compile included
+    n_cli = 256 if quick else 10_000
+    wall_cli, s_cli = _cli_sweep(n_cli, t1)
+    recs.append(record(NAME, f"pendax sweep --samples {n_cli} (CLI, compile included)", wall_cli / 60,
+                       "min", baseline=f"pendax sweep, chunk 64 rate × {n_cli} samples",
+                       baseline_value=n_cli / rates[64] / 60, quick=quick,
+                       details=f"{s_cli['succeeded']} of {s_cli['samples']} succeeded, within "
+                               f"Eq. (45): {s_cli['within_bounds_fraction']:.4g}; "
+                               f"{n_cli / wall_cli:.1f} samples/s overall"))  # fmt: skip
     # two forced host devices, same per-device chunk, in a child process
     c2 = chunks[-1] if quick else 64
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
@@ -106,10 +210,6 @@ def run(quick: bool) -> list[dict]:
     recs.append(record(NAME, f"sweep throughput, chunk ≥ {min(256, big)}", best, "samples/s",
                        baseline="SciPy BDF loop", baseline_value=sc_rate, ratio=best / sc_rate,
                        goal="≥ 50× SciPy loop", goal_met=best / sc_rate >= 50, quick=quick, headline=True))  # fmt: skip
-    est = 10_000 / best
-    recs.append(record(NAME, "10,000-sample sweep of case (i), estimated from that rate", est / 60, "min",
-                       goal="< 15 min", goal_met=est < 900, quick=quick,
-                       details="extrapolated: 10,000 / best samples/s (not run)"))  # fmt: skip
     return recs
 
 
