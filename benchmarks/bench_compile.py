@@ -8,6 +8,10 @@
   included), the same call again, and calls with a new t1 (same padded grid length), new
   tolerances, a new step cap and first step. Baseline: the repeated call; ratio = baseline /
   new-settings call (≈ 1 when nothing recompiles).
+- One Rodas5P step of case (i)'s closed loop (n = 10) and its reverse-mode derivative, each a
+  fresh `jit` lowered and compiled, with the stages in one `lax.scan` (as pendax runs them)
+  against the stages written out (`benchmarks._unrolled_stages`); and `simulate` of case (i)
+  over 25 s with each, timed interleaved after compilation (ratio = unrolled / scanned).
 """
 
 from __future__ import annotations
@@ -66,10 +70,66 @@ def _timed(fn) -> float:
     return time.perf_counter() - t0
 
 
+def _compile_s(fn, *args) -> float:
+    import jax
+
+    t0 = time.perf_counter()
+    jax.jit(fn).lower(*args).compile()
+    return time.perf_counter() - t0
+
+
+def _stage_rows(px, quick: bool) -> list[dict]:
+    import diffrax
+    import jax
+    import jax.numpy as jnp
+
+    from ._unrolled_stages import UnrolledRodas5P
+
+    case = px.paper_case("i")
+    term = diffrax.ODETerm(px.NominalLoop(case.p, case.controller))
+    y = (case.theta0, jnp.zeros_like(case.theta0))
+    recs = []
+    for what, grad in (("one step", False), ("the reverse-mode derivative of one step", True)):
+        ts = {}
+        # two rounds, a fresh function each time: in the second, pendax's inner jitted
+        # functions are already traced for both alike (in the first, for whichever ran first)
+        for _ in range(2):
+            for name, solver in (("scan", px.Rodas5P()), ("unrolled", UnrolledRodas5P())):
+
+                def f(y, solver=solver):
+                    y1 = solver.step(term, 0.0, 1e-3, y, None, None, False)[0]
+                    return jnp.sum(y1[0])
+
+                ts[name] = _compile_s(jax.grad(f) if grad else f, y)
+        recs.append(record(NAME, f"Rodas5P, case (i) closed loop (n = 10), {what}: compile, stages in a scan", ts["scan"], "s",
+                           baseline="stages unrolled", baseline_value=ts["unrolled"],
+                           ratio=ts["unrolled"] / ts["scan"], quick=quick,
+                           details="fresh jit, lower + compile; the second of two alternating rounds"))  # fmt: skip
+    t1 = 2.0 if quick else 25.0
+    runs = {
+        "scan": lambda: px.simulate(case.p, case.controller, case.theta0, t1=t1),
+        "unrolled": lambda: px.simulate(case.p, case.controller, case.theta0, t1=t1,
+                                        solver=UnrolledRodas5P()),
+    }  # fmt: skip
+    for fn in runs.values():
+        fn()
+    reps = 3 if quick else 9
+    ts = {k: [] for k in runs}
+    for _ in range(reps):
+        for k, fn in runs.items():
+            ts[k].append(_timed(fn))
+    scan, unrolled = median(ts["scan"]), median(ts["unrolled"])
+    recs.append(record(NAME, f"simulate, case (i), t1 = {t1:g} s, stages in a scan: run time", scan, "s",
+                       baseline="stages unrolled", baseline_value=unrolled, ratio=unrolled / scan,
+                       goal="≥ 0.9 (no slower)", goal_met=unrolled / scan >= 0.9, quick=quick,
+                       details=f"medians of {reps} interleaved calls after compilation"))  # fmt: skip
+    return recs
+
+
 def run(quick: bool) -> list[dict]:
     import pendax as px
 
-    recs = []
+    recs = _stage_rows(px, quick)
     t1 = 2.0 if quick else 25.0
     with tempfile.TemporaryDirectory(prefix="pendax-bench-cache-") as tmp:
         cache = str(Path(tmp) / "xla")

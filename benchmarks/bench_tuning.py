@@ -1,9 +1,17 @@
 """Cost of gradients through the stiff solves (issue: tuning): one value-and-gradient of a tuning
 objective against one forward evaluation of the same objective (same jitted solve, same gains),
-and the wall time of one Adam iteration, for the nominal and the uncertain system (case i)."""
+and the wall time of one Adam iteration, for the nominal and the uncertain system (case i).
+
+First compilation (issue 25): `jit(value_and_grad)` of the objective `pendax tune` builds by
+default (case (i), effort over T = 3 s), traced, lowered and compiled in a fresh process (no
+compilation cache), in reverse mode and in forward mode with two gains."""
 
 from __future__ import annotations
 
+import json
+import os
+import subprocess
+import sys
 import time
 
 import jax
@@ -27,12 +35,53 @@ def _timed(fns, reps):
     return [median(t) for t in ts]
 
 
+_FIRST_COMPILE = """
+import json, sys, time
+import pendax as px
+from pendax import _objectives as ob
+mode = sys.argv[1]
+prob = px.make_problem("i", t1=float(sys.argv[2]), mode=mode)
+gm = px.GainMap()
+z = gm.to_z({"a1": 1.0, "a2": 1.0, "a12": 0.5, "k": 10.0, "eps": 1e-4, "beta": 1e5})
+w, sc = ob._full_weights(prob, {"effort": 1.0}, None)
+if mode == "reverse":
+    fn, args = ob._vg_reverse_jit, (z, prob, gm, w, sc, None)
+else:
+    zt = {k: z[k] for k in ("a1", "a12")}
+    zf = {k: v for k, v in z.items() if k not in zt}
+    fn, args = ob._vg_forward_jit, (zt, zf, prob, gm, w, sc, None)
+t0 = time.perf_counter()
+lowered = fn.lower(*args)
+t1 = time.perf_counter()
+lowered.compile()
+t2 = time.perf_counter()
+print(json.dumps({"lower_s": t1 - t0, "compile_s": t2 - t1}))
+"""
+
+
+def _first_compile(mode: str, t1: float) -> dict:
+    """Trace + lower and XLA compile of the tuning objective's value-and-gradient in a fresh
+    process without any compilation cache."""
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    out = subprocess.run([sys.executable, "-c", _FIRST_COMPILE, mode, str(t1)], env=env,
+                         check=True, capture_output=True, text=True).stdout  # fmt: skip
+    return json.loads(out.strip().splitlines()[-1])
+
+
 def run(quick: bool) -> list[dict]:
     import pendax as px
 
     reps = 2 if quick else 9
     t1 = 0.5 if quick else 2.0
     recs = []
+    t_first = 0.5 if quick else 3.0
+    for mode, what in (("reverse", "reverse mode, all 6 gains"),
+                       ("forward", "forward mode, a1 and a12")):  # fmt: skip
+        c = _first_compile(mode, t_first)
+        total = c["lower_s"] + c["compile_s"]
+        recs.append(record(NAME, f"first jit(value_and_grad), case (i), effort over T = {t_first} s, {what}", total, "s",
+                           goal="≤ 10 s", goal_met=total <= 10.0, quick=quick, headline=mode == "reverse",
+                           details=f"fresh process, no compilation cache: trace + lower {c['lower_s']:.1f} s, XLA compile {c['compile_s']:.1f} s"))  # fmt: skip
     for label, uncertain, weights in (
         ("nominal (effort + terminal)", False, {"effort": 1.0, "terminal": 1.0}),
         ("uncertain (track + Qu)", True, {"track": 1.0, "Qu": 1.0}),

@@ -11,7 +11,8 @@
 - `<!-- pendax:benchmarks-readme -->` becomes `benchmarks/README.md` (less its title) with those
   tables in place of the ones between its markers.
 - `[[bench KEY | FIGURE]]` in prose becomes that figure's value from `benchmarks/results/KEY.json`
-  with the date and commit of the run (`[[bench KEY | FIGURE | ratio]]`: its ratio). A figure
+  with the date and commit of the run (`[[bench KEY | FIGURE | ratio]]`: its ratio;
+  `| baseline_value`: its baseline's value). A figure
   that is not in the results fails the build.
 - `<!-- pendax:layout -->` becomes the list of pendax's modules with the first paragraph of
   each module's docstring.
@@ -128,7 +129,9 @@ def _layout() -> str:
     return "\n".join(out) + "\n"
 
 
-_BENCH = re.compile(r"\[\[bench\s+([a-z_]+)\s*\|\s*([^|\]]+?)\s*(?:\|\s*(value|ratio)\s*)?\]\]")
+_BENCH = re.compile(
+    r"\[\[bench\s+([a-z_]+)\s*\|\s*([^|\]]+?)\s*(?:\|\s*(value|ratio|baseline_value)\s*)?\]\]"
+)
 
 
 def _bench(results: dict, m: re.Match, where: str) -> str:
@@ -141,7 +144,10 @@ def _bench(results: dict, m: re.Match, where: str) -> str:
             f"{[r['figure'] for r in results.get(key, [])]})"
         )
     r = hits[0]
-    text = H.fmt_ratio(r["ratio"]) if field == "ratio" else H.fmt(r["value"], r["unit"])
+    if field == "ratio":
+        text = H.fmt_ratio(r["ratio"])
+    else:  # the figure's value or its baseline's, in the figure's unit
+        text = H.fmt(r[field], r["unit"])
     commit = r["versions"].get("pendax", "")
     return f"{text} <small>(measured {r['date'][:10]}, pendax {commit})</small>"
 

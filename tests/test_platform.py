@@ -18,8 +18,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import random_pendulum
 
 import pendax as px
+from pendax._robust import largest_eigenvalue
 
 ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:  # `pytest` (not `python -m pytest`) does not add the root
@@ -124,13 +126,14 @@ def test_vmapped_sweep_with_lapack_factorisations_runs_to_completion():
 
 def _lapack_calls(fn, *args) -> set[str]:
     hlo = jax.jit(fn).lower(*args).as_text()
-    return {name for name in ("potrf", "getrf", "syevd") if name in hlo}
+    return {name for name in ("potrf", "getrf", "syevd", "sytrd") if name in hlo}
 
 
 def test_batched_paths_use_lapack():
     """The vmapped closed loop and Rosenbrock step factorise with LAPACK (no plain-XLA loops):
     Cholesky for M (the dense route; the O(n) route has no factorisation), LU for the stage
-    matrix, eigh for Eq. (53)."""
+    matrix, the tridiagonal reduction for Eq. (53)'s largest eigenvalue (then bisection on the
+    one eigenvalue; no full eigh)."""
     case = px.paper_case("i", n=3)
     C = case.controller
     dense = px.LyapunovController(C.V, C.N, C.delta, C.guard, method="dense")
@@ -138,7 +141,7 @@ def test_batched_paths_use_lapack():
     rng = np.random.default_rng(0)
     ys = tuple(jnp.asarray(rng.uniform(-1, 1, (8, 3))) for _ in range(4))
     obs = jax.vmap(lambda *y: loop.observe(0.0, y, None)["beta_required"])
-    assert _lapack_calls(obs, *ys) == {"potrf", "syevd"}
+    assert _lapack_calls(obs, *ys) == {"potrf", "sytrd"}
 
     solver = px.Rodas5P()
     term = diffrax.ODETerm(loop)
@@ -147,6 +150,25 @@ def test_batched_paths_use_lapack():
         return solver.step(term, 0.0, 1e-3, y, None, None, False)[0]
 
     assert "getrf" in _lapack_calls(jax.vmap(step), *ys)
+
+
+def test_largest_eigenvalue_is_eigvalsh_s_last():
+    """Eq. (53)'s λ_max(M_a) by tridiagonal reduction and bisection (`largest_eigenvalue`)
+    against `eigvalsh(M)[-1]`: mass matrices of random pendulums at random angles (n = 1, 3,
+    10, 30), batched, and matrices with a repeated or clustered top eigenvalue; to 1e-13
+    relative (measured ≤ 1.4e-15)."""
+    rng = np.random.default_rng(0)
+    for n in (1, 3, 10, 30):
+        p = random_pendulum(rng, n)
+        ms = jax.vmap(lambda th, p=p: px.mass_matrix(p, th))(
+            jnp.asarray(rng.uniform(-3, 3, (16, n)))
+        )
+        got = jax.jit(jax.vmap(largest_eigenvalue))(ms)
+        np.testing.assert_allclose(got, np.linalg.eigvalsh(np.asarray(ms))[:, -1], rtol=1e-13)
+    q, _ = np.linalg.qr(rng.standard_normal((6, 6)))
+    for top in ([5.0, 5.0], [5.0, 5.0 * (1 - 1e-12)]):
+        m = q @ np.diag([1.0, 2.0, 3.0, 4.0, *top]) @ q.T
+        np.testing.assert_allclose(largest_eigenvalue(jnp.asarray(m)), max(top), rtol=1e-13)
 
 
 def test_the_platform_check_passes_on_the_pinned_jaxlib():

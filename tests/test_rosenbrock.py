@@ -402,3 +402,34 @@ def test_singular_linear_system_is_reported():
     assert diffrax.is_successful(sol.result)
     # measured 1.6e-6 (the error of the growing solution at rtol 1e-6)
     np.testing.assert_allclose(sol.ys[-1], np.exp(lam) * np.array([1.0, 2.0]), rtol=1.5e-5)
+
+
+def test_scanned_stages_give_the_unrolled_steps_in_the_paper_setting():
+    """The stages in one `lax.scan` (how Rodas5P runs) against the same stages written out one
+    by one (`benchmarks._unrolled_stages`, the readable route): one step of case (i)'s closed
+    loop from 4 random states agrees to round-off (measured: y1 to 1.3e-15 of |y1|, the error
+    estimate to 1e-15 of the step |y1 - y0|), and the whole 25 s run through A = 0 takes the
+    same accepted and rejected steps with θ within 1e-11 rad (measured 2.6e-13) and V within
+    1e-9 relative (measured 5e-11, at V ≈ 1e-11 V0)."""
+    import pendax as px
+    from benchmarks._unrolled_stages import UnrolledRodas5P
+
+    case = px.paper_case("i")
+    term = diffrax.ODETerm(px.NominalLoop(case.p, case.controller))
+    rng = np.random.default_rng(0)
+    step = jax.jit(lambda s, y: s.step(term, 0.0, 1e-2, y, None, None, False)[:2])
+    for _ in range(4):
+        y = (jnp.asarray(case.theta0 + 0.3 * rng.standard_normal(10)),
+             jnp.asarray(rng.standard_normal(10)))  # fmt: skip
+        (y1, err), (y1_ref, err_ref) = step(Rodas5P(), y), step(UnrolledRodas5P(), y)
+        y1, y1_ref = np.concatenate(y1), np.concatenate(y1_ref)
+        err, err_ref = np.concatenate(err), np.concatenate(err_ref)
+        assert np.max(np.abs(y1 - y1_ref)) <= 1e-14 * np.max(np.abs(y1_ref))
+        dy = np.max(np.abs(y1_ref - np.concatenate(y)))
+        assert np.max(np.abs(err - err_ref)) <= 1e-14 * dy
+    a = px.simulate(case.p, case.controller, case.theta0, t1=25.0)
+    b = px.simulate(case.p, case.controller, case.theta0, t1=25.0, solver=UnrolledRodas5P())
+    for k in ("steps", "steps_rejected"):
+        assert int(a.stats[k]) == int(b.stats[k]), k
+    assert np.max(np.abs(np.asarray(a.theta) - np.asarray(b.theta))) <= 1e-11
+    assert np.max(np.abs(np.asarray(a.V) / np.asarray(b.V) - 1)) <= 1e-9

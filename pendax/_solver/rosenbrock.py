@@ -444,26 +444,24 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
     def _stages(self, tab, solve, g, t0, h_t, h, x0, g0, g_t):
         """The `s` stage solves of the W-transformed scheme, multiplied through by h:
         `(I/γ - h J) U_i = g(t0 + c_i h, x0 + Σ_j a_ij U_j) + h d_i g_t + Σ_j C_ij U_j` with
-        `g = h f`, `g_t = h ∂f/∂t`; returns `(K (s, n), y1, y1 - ŷ1)`."""
-        ks = []
-        for i in range(tab.num_stages):
-            if i == 0:
-                gi = g0
-            else:
-                ui = x0
-                for j in range(i):
-                    if tab.a[i, j] != 0:
-                        ui = ui + float(tab.a[i, j]) * ks[j]
-                gi = g(t0 + float(tab.c[i]) * h_t, ui)
-            rhs = gi
-            if tab.d[i] != 0:
-                rhs = rhs + (float(tab.d[i]) * h) * g_t
-            for j in range(i):
-                if tab.C[i, j] != 0:
-                    rhs = rhs + float(tab.C[i, j]) * ks[j]
-            ks.append(solve(rhs))
-        K = jnp.stack(ks)  # (s, n)
+        `g = h f`, `g_t = h ∂f/∂t`; returns `(K (s, n), y1, y1 - ŷ1)`.
+
+        Stages 2..s are one `lax.scan` over the tableau's rows (`K` holds the stages solved so
+        far, zeros after them), so the vector field is traced and compiled once per step, not
+        `s - 1` times: a Rodas5P step of the paper's closed loop compiles in 2.0 s against
+        7.3 s unrolled, its reverse-mode derivative in 7.1 s against 18.8 s, and runs as fast
+        (`benchmarks/bench_compile.py`)."""
         dtype = x0.dtype
+        a, C, d = (jnp.asarray(x, dtype) for x in (tab.a, tab.C, tab.d))
+        c = jnp.asarray(tab.c, jnp.result_type(t0))
+        K = jnp.zeros((tab.num_stages, x0.shape[0]), dtype)
+        K = K.at[0].set(solve(g0 + (d[0] * h) * g_t))
+
+        def stage(K, i):
+            gi = g(t0 + c[i] * h_t, x0 + a[i] @ K)
+            return K.at[i].set(solve(gi + (d[i] * h) * g_t + C[i] @ K)), None
+
+        K, _ = jax.lax.scan(stage, K, jnp.arange(1, tab.num_stages))
         y1 = x0 + jnp.asarray(tab.b, dtype) @ K
         err = jnp.asarray(tab.b_error, dtype) @ K
         return K, y1, err
