@@ -113,24 +113,29 @@ def _sweep_specs(args) -> tuple[list[UncertaintySpec], float | None]:
     return [UncertaintySpec.parse(f"density=uniform:±{hw!r}"), *specs], hw
 
 
-def _rerun_command(args, specs, delta: float) -> str:
-    """The `pendax sweep` command (without --out) that reruns this sweep's samples."""
-    cmd = ["pendax", "sweep", "--samples", str(args.samples), "--seed", str(args.seed), "--case",
-           args.case, "--n", str(args.n), "--start", args.start, "--guard", args.guard,
-           "--delta", repr(delta), "--t1", repr(args.t1), "--rtol", repr(args.rtol), "--atol",
-           repr(args.atol)]  # fmt: skip
-    if args.chunk is not None:
-        cmd += ["--chunk", str(args.chunk)]
+SAMPLE_OPTIONS = ("samples", "seed", "case", "n", "start", "guard", "delta", "t1", "rtol", "atol")
+"""The `pendax sweep` options that define its samples and numbers: a resumed sweep must have the
+same (with the uncertainty model), and the rerun command repeats them."""
+
+
+def _sweep_settings(args, model, delta: float) -> dict:
+    """What defines a sweep's samples and numbers (`SAMPLE_OPTIONS`, `delta` as resolved by
+    the case, and the uncertainty model)."""
+    values = {k: getattr(args, k) for k in SAMPLE_OPTIONS}
+    return {**values, "delta": delta, "uncertainty": model.to_json()}
+
+
+def _rerun_command(settings: dict, chunk: int | None, specs) -> str:
+    """The `pendax sweep` command (without --out) that reruns the sweep of `settings`."""
+    cmd = ["pendax", "sweep"]
+    for k in SAMPLE_OPTIONS:
+        v = settings[k]
+        cmd += [f"--{k}", repr(v) if isinstance(v, float) else str(v)]
+    if chunk is not None:
+        cmd += ["--chunk", str(chunk)]
     for sp in specs:
         cmd += ["--uncertainty", sp.token]
     return shlex.join(cmd)
-
-
-def _sweep_settings(args, specs, model, delta: float) -> dict:
-    """What defines a sweep's samples and numbers (a resumed sweep must have the same)."""
-    return {"samples": args.samples, "seed": args.seed, "case": args.case, "n": args.n,
-            "start": args.start, "guard": args.guard, "delta": delta, "t1": args.t1,
-            "rtol": args.rtol, "atol": args.atol, "uncertainty": model.to_json()}  # fmt: skip
 
 
 def _sweep(args) -> int:
@@ -152,7 +157,7 @@ def _sweep(args) -> int:
     except ValueError as err:
         raise ValueError(f"--uncertainty {err}") from None
     delta = float(case.controller.delta)
-    settings = _sweep_settings(args, specs, model, delta)
+    settings = _sweep_settings(args, model, delta)
     out = Path(args.out)
     prior = None
     if args.resume:
@@ -197,12 +202,9 @@ def _sweep(args) -> int:
         raise RuntimeError(folder.write_failed(err, out, args.argv)) from None
     if not lead:
         return 0
-    summary = {"case": args.case, "n": args.n, "start": args.start, "guard": args.guard,
-               "delta": delta, "seed": args.seed, "t1": args.t1, "rtol": args.rtol,
-               "atol": args.atol, "chunk": args.chunk, "density_halfwidth": halfwidth,
+    summary = {**settings, "chunk": args.chunk, "density_halfwidth": halfwidth,
                "uncertainty_options": [sp.token for sp in specs],
-               "uncertainty": model.to_json(), "rerun": _rerun_command(args, specs, delta),
-               **res.summary(), "meta": {**run_metadata(SWEEP_UNITS, args.command_line),
+               "rerun": _rerun_command(settings, args.chunk, specs), **res.summary(), "meta": {**run_metadata(SWEEP_UNITS, args.command_line),
                                          "resumed_after_sample": keep if args.resume else None}}  # fmt: skip
     write_json(out / "summary.json", summary, out)
     if not args.no_figures:

@@ -448,9 +448,9 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
 
         Stages 2..s are one `lax.scan` over the tableau's rows (`K` holds the stages solved so
         far, zeros after them), so the vector field is traced and compiled once per step, not
-        `s - 1` times: a Rodas5P step of the paper's closed loop compiles in 2.0 s against
-        7.3 s unrolled, its reverse-mode derivative in 7.1 s against 18.8 s, and runs as fast
-        (`benchmarks/bench_compile.py`)."""
+        `s - 1` times; the sums run term by term in the written-out order, so the step is the
+        written-out one bit for bit (`benchmarks/_unrolled_stages.py`; compile times and run
+        time of both in `benchmarks/bench_compile.py`)."""
         dtype = x0.dtype
         a, C, d = (jnp.asarray(x, dtype) for x in (tab.a, tab.C, tab.d))
         c = jnp.asarray(tab.c, jnp.result_type(t0))
@@ -458,8 +458,15 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
         K = K.at[0].set(solve(g0 + (d[0] * h) * g_t))
 
         def stage(K, i):
-            gi = g(t0 + c[i] * h_t, x0 + a[i] @ K)
-            return K.at[i].set(solve(gi + (d[i] * h) * g_t + C[i] @ K)), None
+            # sums term by term in the written-out order, not as `a[i] @ K`: a product that
+            # `vmap` batches would round by the lane count, and a zero coefficient adds an exact 0
+            ui = x0
+            for j in range(tab.num_stages - 1):
+                ui = ui + a[i, j] * K[j]
+            rhs = g(t0 + c[i] * h_t, ui) + (d[i] * h) * g_t
+            for j in range(tab.num_stages - 1):
+                rhs = rhs + C[i, j] * K[j]
+            return K.at[i].set(solve(rhs)), None
 
         K, _ = jax.lax.scan(stage, K, jnp.arange(1, tab.num_stages))
         y1 = x0 + jnp.asarray(tab.b, dtype) @ K
