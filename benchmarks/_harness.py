@@ -136,6 +136,23 @@ def time_calls(fn: Callable[[], Any], repeats: int, block: Callable[[Any], Any] 
     return ts
 
 
+def interleaved_medians(fns: list[Callable[[], Any]], repeats: int) -> list[float]:
+    """Median wall time (s) of each function in `fns` after one untimed call each (compile),
+    the calls interleaved (f1, f2, ..., f1, ...) so that a load change on this shared machine
+    hits every one alike; each result is `jax.block_until_ready`-ed inside the timed region."""
+    import jax
+
+    for fn in fns:
+        jax.block_until_ready(fn())
+    ts = [[] for _ in fns]
+    for _ in range(repeats):
+        for fn, t in zip(fns, ts, strict=True):
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn())
+            t.append(time.perf_counter() - t0)
+    return [median(t) for t in ts]
+
+
 def simulation_runs(call: Callable[[], Any], repeats: int):
     """A pendax simulation timed the pendax way: the first call (compile + run) apart, then up
     to `repeats` runs (stopping at a failed one). Returns (first_call_s, last result,

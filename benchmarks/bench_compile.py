@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._harness import median, record
+from ._harness import interleaved_medians, median, record
 
 NAME = "compile"
 GOAL_SECOND = 1.5  # s, issue 22: a second `pendax reproduce` compiles in at most this
@@ -111,14 +111,8 @@ def _stage_rows(px, quick: bool) -> list[dict]:
         "unrolled": lambda: px.simulate(case.p, case.controller, case.theta0, t1=t1,
                                         solver=UnrolledRodas5P()),
     }  # fmt: skip
-    for fn in runs.values():
-        fn()
     reps = 3 if quick else 9
-    ts = {k: [] for k in runs}
-    for _ in range(reps):
-        for k, fn in runs.items():
-            ts[k].append(_timed(fn))
-    scan, unrolled = median(ts["scan"]), median(ts["unrolled"])
+    scan, unrolled = interleaved_medians([runs["scan"], runs["unrolled"]], reps)
     recs.append(record(NAME, f"simulate, case (i), t1 = {t1:g} s, stages in a scan: run time", scan, "s",
                        baseline="stages unrolled", baseline_value=unrolled, ratio=unrolled / scan,
                        goal="≥ 0.9 (no slower)", goal_met=unrolled / scan >= 0.9, quick=quick,

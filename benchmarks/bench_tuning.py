@@ -14,25 +14,9 @@ import subprocess
 import sys
 import time
 
-import jax
-
-from ._harness import median, record
+from ._harness import interleaved_medians, record
 
 NAME = "tuning"
-
-
-def _timed(fns, reps):
-    """Median wall time of each function in `fns`, the calls interleaved (f1, f2, ..., f1, ...)
-    so that a load change on this shared machine hits every one alike."""
-    for fn in fns:
-        jax.block_until_ready(fn())  # compile
-    ts = [[] for _ in fns]
-    for _ in range(reps):
-        for fn, t in zip(fns, ts, strict=True):
-            t0 = time.perf_counter()
-            jax.block_until_ready(fn())
-            t.append(time.perf_counter() - t0)
-    return [median(t) for t in ts]
 
 
 _FIRST_COMPILE = """
@@ -95,7 +79,7 @@ def run(quick: bool) -> list[dict]:
         # forward mode (diffrax.ForwardMode): one tangent per tuned gain
         probf = px.make_problem("i", t1=t1, uncertain=uncertain, mode="forward")
         vgf = px.value_and_grad(probf, weights, gm, names=names)
-        t_f, t_vg, t_vgf = _timed(
+        t_f, t_vg, t_vgf = interleaved_medians(
             [lambda f=f, z=z: f(z)[0], lambda vg=vg, z=z: vg(z)[1], lambda vgf=vgf, z=z: vgf(z)[1]],
             reps,
         )

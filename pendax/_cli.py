@@ -202,10 +202,12 @@ def _sweep(args) -> int:
         raise RuntimeError(folder.write_failed(err, out, args.argv)) from None
     if not lead:
         return 0
+    meta = {**run_metadata(SWEEP_UNITS, args.command_line),
+            "resumed_after_sample": keep if args.resume else None}  # fmt: skip
     summary = {**settings, "chunk": args.chunk, "density_halfwidth": halfwidth,
                "uncertainty_options": [sp.token for sp in specs],
-               "rerun": _rerun_command(settings, args.chunk, specs), **res.summary(), "meta": {**run_metadata(SWEEP_UNITS, args.command_line),
-                                         "resumed_after_sample": keep if args.resume else None}}  # fmt: skip
+               "rerun": _rerun_command(settings, args.chunk, specs), **res.summary(),
+               "meta": meta}  # fmt: skip
     write_json(out / "summary.json", summary, out)
     if not args.no_figures:
         from . import plots as pl

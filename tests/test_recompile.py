@@ -10,15 +10,17 @@ import pendax as px
 from pendax import _simulate
 
 
-def _counting(monkeypatch):
+def _counting(monkeypatch, module=_simulate):
+    """A list that grows by one each time `module`'s `solve_loop` is called, which happens
+    only while a program around it is traced."""
     traces = []
-    inner = _simulate.solve_loop
+    inner = module.solve_loop
 
-    def counted(*args, **kwargs):  # runs only while `_solve` is traced
+    def counted(*args, **kwargs):
         traces.append(1)
         return inner(*args, **kwargs)
 
-    monkeypatch.setattr(_simulate, "solve_loop", counted)
+    monkeypatch.setattr(module, "solve_loop", counted)
     return traces
 
 
@@ -72,14 +74,7 @@ def test_a_sweep_takes_a_new_horizon_and_tolerance_without_compiling(monkeypatch
     from pendax import _sweeps
 
     case, model = px.paper_case("i", n=3), px.paper_uncertainty(3)
-    traces = []
-    inner = _sweeps.solve_loop
-
-    def counted(*args, **kwargs):
-        traces.append(1)
-        return inner(*args, **kwargs)
-
-    monkeypatch.setattr(_sweeps, "solve_loop", counted)
+    traces = _counting(monkeypatch, _sweeps)
     run = lambda **kw: px.sweep(case.p, case.controller, case.smc, case.theta0, model, 2, seed=1,
                                 **kw)  # fmt: skip
     first = run(t1=0.5)
@@ -100,14 +95,7 @@ def test_a_tuning_objective_takes_a_new_horizon_and_tolerance_without_compiling(
     from pendax import _objectives
 
     p, ctrl, theta0 = _own()
-    traces = []
-    inner = _objectives.solve_loop
-
-    def counted(*args, **kwargs):
-        traces.append(1)
-        return inner(*args, **kwargs)
-
-    monkeypatch.setattr(_objectives, "solve_loop", counted)
+    traces = _counting(monkeypatch, _objectives)
     z = px.GainMap().to_z({"a1": 2.0, "a2": 1.0, "a12": 0.8})
     make = lambda **kw: px.make_problem(p=p, controller=ctrl, theta0=theta0, **kw)
     vg = lambda problem: px.value_and_grad(problem, {"effort": 1.0})(z)

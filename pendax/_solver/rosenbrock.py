@@ -448,9 +448,9 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
 
         Stages 2..s are one `lax.scan` over the tableau's rows (`K` holds the stages solved so
         far, zeros after them), so the vector field is traced and compiled once per step, not
-        `s - 1` times; the sums run term by term in the written-out order, so the step is the
-        written-out one bit for bit (`benchmarks/_unrolled_stages.py`; compile times and run
-        time of both in `benchmarks/bench_compile.py`)."""
+        `s - 1` times. The step agrees with the written-out one to round-off, not bit for bit
+        (XLA fuses the two programs differently; `benchmarks/_unrolled_stages.py`, compile
+        times and run time of both in `benchmarks/bench_compile.py`)."""
         dtype = x0.dtype
         a, C, d = (jnp.asarray(x, dtype) for x in (tab.a, tab.C, tab.d))
         c = jnp.asarray(tab.c, jnp.result_type(t0))
@@ -458,8 +458,8 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
         K = K.at[0].set(solve(g0 + (d[0] * h) * g_t))
 
         def stage(K, i):
-            # sums term by term in the written-out order, not as `a[i] @ K`: a product that
-            # `vmap` batches would round by the lane count, and a zero coefficient adds an exact 0
+            # sums term by term (a zero coefficient adds an exact 0), not as `a[i] @ K`: no
+            # dot product whose summation XLA may choose by the batch size under `vmap`
             ui = x0
             for j in range(tab.num_stages - 1):
                 ui = ui + a[i, j] * K[j]
