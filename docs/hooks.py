@@ -12,8 +12,11 @@
   tables in place of the ones between its markers.
 - `[[bench KEY | FIGURE]]` in prose becomes that figure's value from `benchmarks/results/KEY.json`
   with the date and commit of the run (`[[bench KEY | FIGURE | ratio]]`: its ratio;
-  `| baseline_value`: its baseline's value). A figure
-  that is not in the results fails the build.
+  `| baseline_value`: its baseline's value; `| FIELD`: any other entry of the record, dotted
+  for a nested one, `| stats.steps`; `| when`: the date and commit alone). `| bare` (last)
+  leaves out the date and commit, for a table's cells whose caption states them once: it
+  fails the build unless every record of KEY.json comes from one run. A figure (`\\|` for a
+  `|` in it) or field that is not in the results fails the build.
 - `<!-- pendax:layout -->` becomes the list of pendax's modules with the first paragraph of
   each module's docstring.
 - Before the build, the notebooks of `notebooks/` are executed at the suite's small sizes
@@ -130,26 +133,63 @@ def _layout() -> str:
 
 
 _BENCH = re.compile(
-    r"\[\[bench\s+([a-z_]+)\s*\|\s*([^|\]]+?)\s*(?:\|\s*(value|ratio|baseline_value)\s*)?\]\]"
+    r"\[\[bench\s+([a-z_]+)\s*\|\s*((?:[^|\]\\]|\\\|)+?)\s*"
+    r"(?:\|\s*([A-Za-z_][\w.]*)\s*)?(?:\|\s*([A-Za-z_][\w.]*)\s*)?\]\]"
 )
 
 
+def _field(r: dict, path: str):
+    """`r`'s entry at the dotted `path` (`stats.steps`), or KeyError."""
+    x = r
+    for part in path.split("."):
+        if not isinstance(x, dict) or part not in x:
+            raise KeyError(path)
+        x = x[part]
+    return x
+
+
+def _provenance(r: dict) -> str:
+    return f"measured {r['date'][:10]}, pendax {r['versions'].get('pendax', '')}"
+
+
 def _bench(results: dict, m: re.Match, where: str) -> str:
-    key, figure, field = m.group(1), m.group(2), m.group(3) or "value"
-    hits = [r for r in results.get(key, []) if r["figure"] == figure]
+    key, figure = m.group(1), m.group(2).replace("\\|", "|")
+    mods = [g for g in (m.group(3), m.group(4)) if g]
+    bare = "bare" in mods
+    fields = [g for g in mods if g != "bare"]
+    token = f"[[bench {key} | {figure}{''.join(' | ' + g for g in mods)}]]"
+    if len(fields) > 1 or mods.count("bare") > 1:
+        raise ValueError(f"{where}: {token}: at most one field and one 'bare'")
+    field = fields[0] if fields else "value"
+    records = results.get(key, [])
+    hits = [r for r in records if r["figure"] == figure]
     if len(hits) != 1:
         raise ValueError(
-            f"{where}: [[bench {key} | {figure}]] matches {len(hits)} records of "
-            f"benchmarks/results/{key}.json (figures there: "
-            f"{[r['figure'] for r in results.get(key, [])]})"
+            f"{where}: {token} matches {len(hits)} records of "
+            f"benchmarks/results/{key}.json (figures there: {[r['figure'] for r in records]})"
         )
     r = hits[0]
+    if field == "when":
+        return _provenance(r)
     if field == "ratio":
         text = H.fmt_ratio(r["ratio"])
-    else:  # the figure's value or its baseline's, in the figure's unit
-        text = H.fmt(r[field], r["unit"])
-    commit = r["versions"].get("pendax", "")
-    return f"{text} <small>(measured {r['date'][:10]}, pendax {commit})</small>"
+    else:  # the figure's value, its baseline's, or another entry of its record
+        try:
+            x = _field(r, field)
+        except KeyError:
+            raise ValueError(f"{where}: {token}: the record has no {field!r}") from None
+        if isinstance(x, (dict, list)):
+            raise ValueError(f"{where}: {token}: {field!r} is not a number")
+        text = H.fmt(x, r["unit"])
+    if bare:  # a table's cells: the provenance is stated once, so it must be one run's
+        runs = {_provenance(q) for q in records}
+        if len(runs) != 1:
+            raise ValueError(
+                f"{where}: {token}: 'bare' needs every record of {key}.json from one run "
+                f"(found {sorted(runs)})"
+            )
+        return text
+    return f"{text} <small>({_provenance(r)})</small>"
 
 
 #: notebooks executed at once: one per core at most, so that a cell's time is its own compute

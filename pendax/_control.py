@@ -18,9 +18,9 @@ scale-free distance $\rho = |A|/\sqrt{2a_2V}$ (`slide_weight`): $\ddot\theta =
 for $\rho \le w$ and 0 for $\rho \ge 2w$ (`slide_width` $w$ = 2e-4; 50× wider on the side where
 Eq. 36 drives the loop away from $A = 0$, reached only by a step overshooting it), and
 $\kappa = \sqrt c/(2a_2w)$ (`slide_rate`, matched to the rate at which Eq. 36 arrives). Off
-the band the force is Eq. (36) to the bit. Inside it the constraint is off by
-$A\cdot(\ddot\theta_s - g) = O(|A|)$, which costs V about $2w^2 + 2\sqrt c\,w/(a_2\kappa)
-= 6w^2$ relative. A user V gets
+the band the force is Eq. (36) (the Tikhonov guard's, to round-off). Inside it the
+constraint is off by $A\cdot(\ddot\theta_s - g) = O(|A|)$, which costs V about
+$2w^2 + 2\sqrt c\,w/(a_2\kappa) = 6w^2$ relative. A user V gets
 the same through `AbstractLyapunov.sliding_motion` (autodiff, $O(n^2)$).
 
 **The Tikhonov guard** (`guard="tikhonov"`, and inside Eq. 36 of the sliding guard):
@@ -42,8 +42,9 @@ $\alpha = 2a_{12}/a_2$), so the smooth force $M(g - M^{-1}Q)$, which gives $\ddo
 satisfies the constraint for every $A$. It hands over to it inside the Tikhonov layer,
 $Q^C = A^T\lambda + \sigma\,M(g - M^{-1}Q)$, so $A\ddot\theta = b$ holds to round-off; but
 $\ddot\theta = g$ drives $A$ through zero ($\dot A = -(ce + a_{12}A)/a_2$), the two parts
-balance stiffly, its step count is erratic (1,038 to 19,045 steps) and its gradients blow up.
-Kept for comparison; a user V (no split) and several constraint rows use Tikhonov instead.
+balance stiffly, its step count is erratic (640 to 3,642 steps in benchmark `singular`'s cases
+i-iii) and its gradients blow up. Kept for comparison; a user V (no split) and several
+constraint rows use Tikhonov instead.
 """
 
 from __future__ import annotations

@@ -285,7 +285,8 @@ def test_halfwidth_is_the_density_shortcut():
 
 def test_sweep_any_uncertainty_from_the_command_line(tmp_path, capsys, monkeypatch):
     """`pendax sweep --n 3 --uncertainty ...` (three fields, one normal), start at zero, its own
-    rtol: samples.npy holds every sampled field inside its range, the engine got the options,
+    rtol, atol, guard and delta (docs/sweeps.md: as for `reproduce`): samples.npy holds every
+    sampled field inside its range, the engine got the options,
     and the summary alone reruns the sweep: its resolved model draws the samples' bits, and its
     `rerun` command writes the same samples.npy."""
     calls = []
@@ -293,13 +294,15 @@ def test_sweep_any_uncertainty_from_the_command_line(tmp_path, capsys, monkeypat
     monkeypatch.setattr(px, "sweep", lambda *a, **k: calls.append((a, k)) or real(*a, **k))
     out = tmp_path / "sweep"
     argv = ["sweep", "--samples", "4", "--t1", "1", "--n", "3", "--seed", "5", "--start", "zero",
-            "--rtol", "1e-6", "--uncertainty", "l=uniform:±5%", "--uncertainty",
+            "--rtol", "1e-6", "--atol", "1e-13", "--guard", "tikhonov", "--delta", "1e-14",
+            "--uncertainty", "l=uniform:±5%", "--uncertainty",
             "density=normal:7850,50", "--uncertainty", "c_hat=uniform:0.005,0.02", "--out",
             str(out), "--quiet"]  # fmt: skip
     assert main(argv) == 0
     ((args, kw),) = calls
     np.testing.assert_array_equal(args[3], np.zeros(3))  # theta0 of --start zero
-    assert kw["rtol"] == 1e-6 and kw["atol"] == 1e-14 and kw["t1"] == 1.0
+    assert kw["rtol"] == 1e-6 and kw["atol"] == 1e-13 and kw["t1"] == 1.0
+    assert args[1].guard == "tikhonov" and float(args[1].delta) == 1e-14
     z = np.load(out / "samples.npy")
     s = json.loads((out / "summary.json").read_text())
     assert [k for k in z.dtype.names if k.startswith("param_")] == [
@@ -310,7 +313,8 @@ def test_sweep_any_uncertainty_from_the_command_line(tmp_path, capsys, monkeypat
     assert np.all((z["param_l"] >= 0.95 * l0) & (z["param_l"] <= 1.05 * l0))
     assert np.all((z["param_c_hat"] >= 0.005) & (z["param_c_hat"] <= 0.02))
     assert np.all(z["param_density"] > 0) and np.all(np.abs(z["param_density"] - 7850) < 500)
-    assert s["n"] == 3 and s["start"] == "zero" and s["rtol"] == 1e-6 and s["atol"] == 1e-14
+    assert s["n"] == 3 and s["start"] == "zero" and s["rtol"] == 1e-6 and s["atol"] == 1e-13
+    assert s["guard"] == "tikhonov" and s["delta"] == 1e-14
     assert s["density_halfwidth"] is None
     assert s["uncertainty_options"] == ["l=uniform:±5%", "density=normal:7850,50",
                                         "c_hat=uniform:0.005,0.02"]  # fmt: skip

@@ -358,6 +358,16 @@ def test_constraint_enforced(rng, n):
             assert abs(float(d.residual)) <= 1e-10 * scale
             np.testing.assert_allclose(float(d.V), v, rtol=1e-14)
             np.testing.assert_allclose(float(d.norm_A), np.linalg.norm(A), rtol=1e-14)
+            # off the sliding band (σ = 0) the default guard's force is Eq. (36): the Tikhonov
+            # guard's with the same δ, to round-off (docs/control.md). Measured: bit for bit at
+            # n = 1, 3 and for 3 of the 5 pendulums at n = 10, the others 4.5e-16 (Q_c) and
+            # 1.0e-15 (θ̈) apart: the two guards' programs round differently, not "to the bit"
+            t = px.LyapunovController(V, delta=delta, guard="tikhonov").diagnostics(
+                p, theta, thetadot
+            )
+            assert float(d.slide) == 0.0
+            assert rel_err(d.Q_c, t.Q_c) <= 5e-15
+            assert rel_err(d.thetadd, t.thetadd) <= 5e-15
             # Eq. (36)'s multiplier: Q_c = A^T λ
             np.testing.assert_allclose(
                 np.asarray(d.Q_c), A * float(d.lam), rtol=1e-12, atol=1e-12 * np.abs(d.Q_c).max()

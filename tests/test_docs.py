@@ -92,6 +92,22 @@ def test_a_figure_quoted_in_prose_comes_from_the_results_with_its_date_and_commi
     assert rec["date"][:10] in out and rec["versions"]["pendax"] in out
     with pytest.raises(ValueError, match="matches 0 records"):
         hooks._BENCH.sub(lambda m: hooks._bench(results, m, "t.md"), "[[bench nominal | nope]]")
+    # a record's other entries (dotted), its provenance alone, and bare table cells, which need
+    # every record of their file from one run (their caption states it once)
+    one = {"figure": "a | b", "value": 3, "unit": "steps", "ratio": None, "baseline_value": None,
+           "stats": {"steps": 12}, "date": "2026-01-02T00:00:00", "versions": {"pendax": "x1"}}  # fmt: skip
+    other = {**one, "figure": "c", "date": "2026-01-03T00:00:00", "versions": {"pendax": "x2"}}
+
+    def sub(md, res):
+        return hooks._BENCH.sub(lambda m: hooks._bench(res, m, "t.md"), md)
+
+    assert sub(r"[[bench k | a \| b | stats.steps | bare]]", {"k": [one]}) == "12"
+    assert sub(r"[[bench k | a \| b | when]]", {"k": [one]}) == "measured 2026-01-02, pendax x1"
+    assert "2026-01-02" in sub(r"[[bench k | a \| b | stats.steps]]", {"k": [one]})
+    with pytest.raises(ValueError, match="from one run"):
+        sub(r"[[bench k | a \| b | bare]]", {"k": [one, other]})
+    with pytest.raises(ValueError, match="no 'nope'"):
+        sub(r"[[bench k | a \| b | nope]]", {"k": [one]})
     # every token in the docs sources names a record that exists
     for page in (ROOT / "docs").rglob("*.md"):
         for m in hooks._BENCH.finditer(page.read_text()):

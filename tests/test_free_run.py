@@ -46,6 +46,27 @@ def test_free_run_conserves_energy_without_damping(undamped_run):
     assert float(np.ptp(np.asarray(r.theta[:, 3]))) > 1.0
 
 
+def test_the_model_pages_own_pendulum_conserves_energy():
+    """docs/model.md's `mine` (its code as written) run free for 10 s from rest: E constant to
+    about 3e-8 J, as the page says."""
+    plate = px.polygon_body(
+        [[0, 0], [0.3, 0], [0.3, 0.05], [0, 0.05]],
+        upper_hinge=[0.0, 0.025], lower_hinge=[0.3, 0.025], thickness=0.01, density=2700,
+    )  # fmt: skip
+    tri = px.polygon_body(
+        [[0, 0], [0.2, -0.1], [0.2, 0.1]],
+        upper_hinge=[0, 0], lower_hinge=[0.2, 0.0], thickness=0.01, density=7850,
+    )  # fmt: skip
+    mine = px.Pendulum.from_bodies([plate, tri, plate, tri])
+    free = px.simulate(mine, None, [1.2, -0.4, 2.0, 0.3], t1=10.0, rtol=1e-10, atol=1e-12)
+    assert bool(free.success)
+    E = np.asarray(px.energy(mine, free.theta, free.thetadot))
+    drift = float(np.max(np.abs(E - E[0])))
+    # measured 2.6e-8 J (15,877 steps), with a kinetic energy of up to 14.6 J
+    assert drift <= 1e-7, drift
+    assert float(np.max(np.asarray(px.kinetic_energy(mine, free.theta, free.thetadot)))) > 10.0
+
+
 def test_free_run_controller_fields(undamped_run):
     r = undamped_run
     assert r.theta.shape == r.Q_c.shape == (1001, 4)

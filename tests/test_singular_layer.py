@@ -3,6 +3,9 @@ docs/paper-notes.md, 'Through A = 0'): in the user's setting (n = 10, 25 s, defa
 controller), every tolerance from 1e-3 to 1e-10 integrates in a few hundred steps with V on
 V0 e^{-αt}; a run whose constraint breaks says so; inconsistent input is refused first."""
 
+import json
+from pathlib import Path
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -40,14 +43,15 @@ def tolerance_runs():
     return out
 
 
-# measured (2e-4 band, matched κ): steps 181-803 over all 24 runs (the most: case iii at 1e-10);
+# measured (2e-4 band, matched κ): steps 181-803 over all 24 runs (the most: case iii at 1e-10;
+# case ii at 1e-3: 753 at 57849ca, 642 in benchmark `singular` at 045ff9f);
 # V error 2.1e-4 (case i, rtol 1e-3) down to 1.3e-7 (every case from rtol 1e-7 on)
 @pytest.mark.parametrize("case", ["i", "ii", "iii"])
 def test_every_tolerance_integrates_with_V_on_its_exponential(tolerance_runs, case):
     for rtol in RTOLS:
         r = tolerance_runs[case, rtol]
         assert bool(r.solved), (case, rtol, r.message)
-        assert int(r.stats["steps"]) <= 3000, (case, rtol)
+        assert int(r.stats["steps"]) <= 1000, (case, rtol)  # measured 181-803
         assert float(r.V_error) <= _limit(rtol), (case, rtol, float(r.V_error))
         assert bool(r.success) and bool(r.constraint_held)
         # V_error is the figure the docs quote: recompute it from V(t)
@@ -67,9 +71,50 @@ def test_V_error_converges_to_the_guard_bias(tolerance_runs, case):
     assert max(errs) / min(errs) <= 1.3
 
 
+SINGULAR_RESULTS = Path(__file__).resolve().parent.parent / "benchmarks/results/singular.json"
+
+
+@pytest.mark.parametrize("case", ["i", "ii", "iii"])
+def test_the_control_pages_table_is_what_these_runs_give(tolerance_runs, case):
+    """docs/control.md's table of the sliding guard is rendered from benchmark `singular`'s
+    records (the same setting as these runs): each run's steps within 25 % and its V error
+    within 2x of its record. Measured at 57849ca against the records of 045ff9f: V errors the
+    same to 4 digits in every run, steps the same except case ii at rtol 1e-3 (753 vs 642)."""
+    records = {
+        r["rtol"]: r
+        for r in json.loads(SINGULAR_RESULTS.read_text())
+        if r["figure"].startswith(f"case ({case}), slide, rtol") and r["figure"].endswith("steps")
+    }
+    assert set(records) == set(RTOLS)
+    for rtol in RTOLS:
+        r, rec = tolerance_runs[case, rtol], records[rtol]
+        assert rec["atol"] == pytest.approx(rtol / 100)
+        steps, V_error = int(r.stats["steps"]), float(r.V_error)
+        assert 0.75 <= steps / rec["steps"] <= 1.25, (rtol, steps, rec["steps"])
+        assert 0.5 <= V_error / rec["V_error"] <= 2.0, (rtol, V_error, rec["V_error"])
+
+
+def test_the_loop_reaches_A_0_at_t_star():
+    """t* = 0.651 s in case (i) (docs/control.md): the first time |A|²/(2a2V) <= 1e-6 on a
+    1 ms grid, every default (measured 0.651 s; the first saved σ = 1 at 0.652 s)."""
+    pc = px.paper_case("i")
+    r = px.simulate(pc.p, pc.controller, pc.theta0, t1=1.0, dt_save=1e-3)
+    assert bool(r.success)
+    t, rho2 = np.asarray(r.t), np.asarray(r.norm_A) ** 2 / (2.0 * np.asarray(r.V))  # a2 = 1
+    reached = np.flatnonzero(rho2 <= 1e-6)
+    assert reached.size
+    assert abs(t[reached[0]] - 0.651) <= 2e-3, t[reached[0]]
+
+
+# measured at every rtol 1e-3 ... 1e-10 (the largest |Q^C| of a hinge on the 0.01 s grid, and
+# when): case i 290.199 N m at 1.88 s (after t*), ii 351.199 at 0.18 s, iii 805.473 at 0.16 s
+# (290.195 / 351.203 / 805.476 at rtol 1e-3)
+PEAKS = {"i": (290.199, 1.88), "ii": (351.199, 0.18), "iii": (805.473, 0.16)}
+
+
 def test_the_loop_slides_after_t_star_and_ends_on_the_manifold(tolerance_runs):
     """t* = 0.651 s in case (i): before it Eq. (36) (σ = 0), after it the sliding motion
-    (σ = 1) to the end, at every tolerance; the torque peak is that of the earlier runs."""
+    (σ = 1) to the end, at every tolerance; the peak torques of cases i-iii, and when."""
     enters = []
     for rtol in RTOLS:
         r = tolerance_runs["i", rtol]
@@ -78,8 +123,12 @@ def test_the_loop_slides_after_t_star_and_ends_on_the_manifold(tolerance_runs):
         assert on.size and np.all(sl[on[0] :] == 1.0), rtol  # once on the manifold, it stays
         assert np.all(sl[t <= 0.64] == 0.0), rtol
         enters.append(t[on[0]])
-        # measured 290.199 N m at every rtol <= 1e-4 (290.198 at 1e-3), as the Tikhonov runs
-        assert np.abs(np.asarray(r.Q_c)).max() == pytest.approx(290.199, abs=2e-2)
+    for (case, rtol), r in tolerance_runs.items():  # the peak torques of docs/control.md
+        Q = np.abs(np.asarray(r.Q_c))
+        peak, when = PEAKS[case]
+        assert Q.max() == pytest.approx(peak, abs=2e-2), (case, rtol, Q.max())
+        t_peak = float(np.asarray(r.t)[np.unravel_index(np.argmax(Q), Q.shape)[0]])
+        assert abs(t_peak - when) <= 0.02, (case, rtol, t_peak)
     print("first saved time on the manifold, rtol 1e-3 ... 1e-10:", enters)
     assert all(0.65 <= x <= 0.66 for x in enters[2:])  # from rtol 1e-5 on: on the 0.01 s grid
     assert all(0.65 <= x <= 0.75 for x in enters[:2])

@@ -3,7 +3,9 @@ policy and its counters) and diffrax's features with every pendax solver (events
 progress meters, adjoints, vmap, grad through t1, dtypes, complex states)."""
 
 import dataclasses
+import re
 import warnings
+from pathlib import Path
 from typing import ClassVar
 
 import diffrax
@@ -91,6 +93,38 @@ def test_ros34pw2_tableau_order_conditions():
         U[i] = (r + sum(tab.C[i, j] * U[j] for j in range(i))) / (1 / tab.gamma - z)
     assert abs(1 + tab.b @ np.array(U)) < 1e-9
     assert ROS34PW2().order(None) == 3 and ROS34PW2().error_order(None) == 3
+
+
+def _stability(tab, z):
+    """R(z) of the method with the exact Jacobian: one step of y' = λy, z = hλ, y0 = 1."""
+    U = []
+    for i in range(tab.num_stages):
+        r = z * (1 + sum(tab.a[i, j] * U[j] for j in range(i)))
+        U.append((r + sum(tab.C[i, j] * U[j] for j in range(i))) / (1 / tab.gamma - z))
+    return 1 + np.asarray(tab.b) @ np.array(U)
+
+
+def test_rodas5p_tableau_stiffly_accurate_l_stable_with_an_order_4_dense_output():
+    """docs/solvers.md: Rodas5P is L-stable, stiffly accurate, with an order-4 dense output (the
+    linear order conditions of the interpolant; Rodas4's for comparison: order 3)."""
+    tab = Rodas5P.tableau
+    # stiffly accurate: y1 is the last stage's input plus U_s
+    np.testing.assert_array_equal(tab.b[:-1], tab.a[-1, :-1])
+    assert tab.b[-1] == 1.0
+    # L-stable: |R(iy)| <= 1 on the imaginary axis (the one pole, 1/γ, is in the right half
+    # plane) and R(z) -> 0 as z -> -∞ (measured: |R(iy)| from 1.0 at y = 1e-3 down to 1.3e-7
+    # at y = 1e8; R(-1e12) = -1.25e-11)
+    ys = np.logspace(-3, 8, 400)
+    assert max(abs(_stability(tab, 1j * y)) for y in ys) <= 1.0 + 1e-12
+    assert tab.gamma > 0
+    assert abs(_stability(tab, -1e12)) < 1e-10  # measured 1.25e-11
+    # the dense output: every h^k, k <= 4, exact (measured <= 4.2e-14), h^5 not (6.3e-4)
+    rng = np.random.default_rng(0)
+    L = rng.normal(size=(4, 4))
+    dense = _taylor_errors(tab, L, L, 5)["dense"]
+    assert np.all(dense[:4] < 1e-12), dense
+    assert dense[4] > 1e-4, dense
+    assert _taylor_errors(Rodas4.tableau, L, L, 4)["dense"][3] > 1e-3  # the check can fail
 
 
 # --- ROS34PW2: convergence with exact, perturbed and frozen Jacobians -------------------------
@@ -311,6 +345,26 @@ def test_w_robertson():
     np.testing.assert_allclose(sol.ys, ref, rtol=2e-5)
     st = rosenbrock_stats(solver, sol)
     assert int(st["jacobian_evaluations_max"]) < int(st["steps"]) // 2
+
+
+def test_the_robertson_example_of_the_solvers_page():
+    """docs/solvers.md's example as written (Robertson to 1e5, rtol 1e-6, atol 1e-10), run from
+    the page's code block: the counts it quotes."""
+    page = (Path(__file__).resolve().parent.parent / "docs" / "solvers.md").read_text()
+    code = re.search(r"## Example\n\n```python\n(.*?)```", page, re.S).group(1)
+    printed = []
+    exec(code, {"print": lambda *a: printed.append(a)})  # noqa: S102 (the page's own code)
+    (w_name, w_y, w), (r_name, r_y, r) = printed
+    assert (w_name, r_name) == ("ROS34PW2", "Rodas5P")
+    # measured: ROS34PW2 574 steps (65 rejected), 80 Jacobians (145 counting rejected steps'),
+    # 574 LU; Rodas5P 100 steps, 100 Jacobians, 100 LU; the page's figures, held to ±15 %
+    assert 490 <= w["steps"] <= 660, w
+    assert w["lu_factorisations"] == w["steps"]
+    assert 68 <= w["jacobian_evaluations"] <= 92 and 123 <= w["jacobian_evaluations_max"] <= 167
+    assert 85 <= r["steps"] <= 115, r
+    assert r["jacobian_evaluations"] == r["lu_factorisations"] == r["steps"]
+    # both reach the same state at t = 1e5 (measured 2.6e-7 apart, relative)
+    np.testing.assert_allclose(np.asarray(w_y), np.asarray(r_y), rtol=2e-6, atol=1e-12)
 
 
 # --- diffrax features with every solver ------------------------------------------------------

@@ -73,11 +73,17 @@ def test_actual_equal_to_nominal(systems):
 # The paper's actual densities: the Eq. (45) bounds hold
 # --------------------------------------------------------------------------------------------
 
-# measured (rtol 1e-7, atol 1e-10, SlidingModeController()):
+# measured (rtol 1e-7, atol 1e-10, SlidingModeController(); steps at 57849ca, with the sliding
+# guard; the rest from before it, the same to 2 digits at 57849ca):
 #   case  max|e_a|   max|ė_a|  max‖s‖    peak|Q_u|/peak|Q_c|  max β_required  steps
-#   (i)   7.2e-11    4.0e-10   1.3e-9    2.49e-3              84.0            ~550
-#   (ii)  8.1e-11    5.5e-10   1.6e-9    2.39e-3              101.5           ~590
-#   (iii) 1.9e-10    1.3e-9    3.7e-9    2.47e-3              281.0           ~1100–1360
+#   (i)   7.2e-11    4.0e-10   1.3e-9    2.49e-3              84.0            228
+#   (ii)  8.1e-11    5.2e-10   1.6e-9    2.39e-3              101.5           229
+#   (iii) 1.9e-10    1.3e-9    3.7e-9    2.47e-3              281.0           241
+MEASURED = {  # max|e_a|, max|ė_a|, max β_required, steps: what docs/uncertain.md quotes
+    "i": (7.2e-11, 4.0e-10, 84.0, 228),
+    "ii": (8.1e-11, 5.2e-10, 101.5, 229),
+    "iii": (1.9e-10, 1.3e-9, 281.0, 241),
+}
 
 
 @pytest.mark.parametrize("case", CASES)
@@ -91,8 +97,12 @@ def test_paper_uncertain_bounds(paper_runs, case):
     assert e.max() <= float(smc.bound_e) == pytest.approx(1e-5)
     assert edot.max() <= float(smc.bound_edot) == pytest.approx(2e-4)
     assert _norm_s(res).max() <= 1e-4
-    # errors are far inside the bounds (≈ 1e-10, at the absolute tolerance)
-    assert e.max() <= 1e-8
+    # errors are far inside the bounds (≈ 1e-10, at the absolute tolerance): within 5x of the
+    # measured values above (docs/uncertain.md: 7.2e-11 and 4.0e-10 in case i)
+    e_max, edot_max, _, steps = MEASURED[case]
+    assert e.max() <= 5 * e_max, e.max()
+    assert edot.max() <= 5 * edot_max, edot.max()
+    assert int(res.stats["steps"]) <= 1.5 * steps, int(res.stats["steps"])
     # the actual system reaches the target too
     assert np.max(np.abs(np.asarray(res.theta_a[-1]) - CASES[case])) < 1e-3
     # Q_u is a small correction on top of Q_c
@@ -106,10 +116,9 @@ def test_beta_certificate_paper(paper_runs, systems, case):
     res = paper_runs[case]
     br = np.asarray(res.beta_required)
     assert np.all(np.isfinite(br))
-    # measured (case i, ii, iii): about 84, 100, 280, so β = 1e5 is 350-1200x what Eq. (53)
-    # asks; the bounds sit within 3x of those
-    measured = {"i": 84.0, "ii": 100.0, "iii": 280.0}[case]
-    assert measured / 3 < br.max() < measured * 3, br.max()
+    # measured (case i, ii, iii): 84.0, 101.5, 281.0, so β = 1e5 is 350-1200x what Eq. (53)
+    # asks (docs/uncertain.md: about 84, 100 and 280); held to 5 %
+    assert br.max() == pytest.approx(MEASURED[case][2], rel=0.05), br.max()
     # the per-instant function agrees with the stored series
     p, pa, _ = systems
     j = int(np.argmax(br))
@@ -117,6 +126,20 @@ def test_beta_certificate_paper(paper_runs, systems, case):
         p, pa, 10.0, res.Q_c[j], res.theta[j], res.thetadot[j], res.theta_a[j], res.thetadot_a[j]
     )
     np.testing.assert_allclose(float(one), br[j], rtol=1e-10)
+
+
+def test_propose_beta_in_the_paper_setting(paper_runs, systems):
+    """docs/uncertain.md: `propose_beta` in case (i) with ±150 kg/m³ gives a worst estimate of
+    about 180 over the uncertainty box (its corners and 64 draws), and proposes 10x that. The
+    coupled run's nominal states stand for a nominal `simulate` run (measured 181.14312 from
+    them, 181.14314 from `simulate(..., t1=25.0)`)."""
+    p, _, _ = systems
+    model = px.paper_uncertainty(10, 150.0)
+    prop = px.propose_beta(p, paper_runs["i"], k=10.0, model=model)
+    assert prop["samples"] == 4 + 64
+    # measured 181.1 (at a corner of the box): the page's "about 180", held to 5 %
+    assert prop["beta_worst_estimate"] == pytest.approx(181.1, rel=0.05)
+    assert prop["beta"] == pytest.approx(10 * prop["beta_worst_estimate"], rel=1e-12)
 
 
 def test_beta_required_hand(systems, rng):
