@@ -109,14 +109,15 @@ def _step_flops(case, nominal, acts) -> float:
 
 def _eigenvalue_times(px, case, model, reps: int) -> tuple[float, float, float]:
     """Eq. (53)'s λ_max(M_a) over what a chunk's envelope series evaluates (the 64 lanes'
-    actual pendulums at the nominal states of the 201 grid times): `largest_eigenvalue`
-    (Laguerre) and the bisection it replaced, median times interleaved, and their largest
+    actual pendulums at the nominal states of the 201 grid times): the O(n) route
+    (`pendax._chain.largest_mass_eigenvalue`) and the one it replaced (the mass matrix formed,
+    reduced to tridiagonal form and bisected), median times interleaved, and their largest
     relative difference."""
     import jax
     import jax.numpy as jnp
 
+    from pendax._chain import largest_mass_eigenvalue
     from pendax._distributed import LANES
-    from pendax._robust import largest_eigenvalue
 
     from ._bisection_eigenvalue import largest_eigenvalue_bisection
     from ._harness import interleaved_medians
@@ -125,13 +126,14 @@ def _eigenvalue_times(px, case, model, reps: int) -> tuple[float, float, float]:
     nominal = px.solve_nominal_dense(p, case.controller, case.theta0, 25.0, 1e-10, 1e-12)
     theta = jax.vmap(lambda t: nominal.evaluate(t)[0])(jnp.linspace(0.0, 25.0, 201))
     _, acts = model.sample(jax.random.PRNGKey(2), p, LANES)
-    ms = jax.vmap(lambda pa: jax.vmap(lambda th: px.mass_matrix(pa, th))(theta))(acts)
+    old = lambda pa, th: largest_eigenvalue_bisection(px.mass_matrix(pa, th))
     fns = [
-        jax.jit(jax.vmap(jax.vmap(f))) for f in (largest_eigenvalue, largest_eigenvalue_bisection)
+        jax.jit(jax.vmap(lambda pa, f=f: jax.vmap(lambda th: f(pa, th))(theta)))
+        for f in (largest_mass_eigenvalue, old)
     ]
-    new, old = (np.asarray(f(ms)) for f in fns)
-    lag, bis = interleaved_medians([lambda f=f: f(ms) for f in fns], reps)
-    return lag, bis, float(np.max(np.abs(new / old - 1)))
+    new_v, old_v = (np.asarray(f(acts)) for f in fns)
+    t_new, t_old = interleaved_medians([lambda f=f: f(acts) for f in fns], reps)
+    return t_new, t_old, float(np.max(np.abs(new_v / old_v - 1)))
 
 
 def _cli_sweep(samples: int, t1: float) -> tuple[float, dict]:
@@ -191,13 +193,13 @@ def run(quick: bool) -> list[dict]:
                                f"{achieved:.2f} GFLOP/s, {achieved / peak * 100:.2g} % of peak "
                                "(ratio = fraction of peak)"))  # fmt: skip
     lag, bis, diff = _eigenvalue_times(px, case, model, 3 if quick else 15)
-    recs.append(record(NAME, "λ_max(M_a) of a 64-lane chunk's 201 grid states (Laguerre)", lag * 1e3,
-                       "ms", baseline="bisection on the Sturm sequence (benchmarks/"
+    recs.append(record(NAME, "λ_max(M_a) over a 64-lane chunk's 201 grid states, O(n)", lag * 1e3,
+                       "ms", baseline="M formed, tridiagonalised and bisected (benchmarks/"
                        "_bisection_eigenvalue.py)", baseline_value=bis * 1e3, ratio=bis / lag,
                        quick=quick,
-                       details="Eq. (53)'s largest eigenvalue, the tridiagonal reduction included, "
-                               "as the sweep takes it at every step and grid time; median of "
-                               f"interleaved runs; largest relative difference {diff:.1e}"))  # fmt: skip
+                       details="Eq. (53)'s largest eigenvalue as the sweep takes it at every step "
+                               "and grid time (Laguerre's iteration on the pivots of M - λI); "
+                               f"median of interleaved runs; largest relative difference {diff:.1e}"))  # fmt: skip
     # what the envelopes over time cost: the same sweep with a grid of 2 points (t = 0, t1)
     c0 = chunks[0]
     rate2, wall2, _ = _pendax_rate(px, case, model, c0, c0, t1, envelope_points=2)

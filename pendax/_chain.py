@@ -1,4 +1,4 @@
-r"""O(n) dynamics of the n-body chain: $M(\theta)v$, $M(\theta)^{-1}v$, $Q$ and $\ddot\theta$.
+r"""O(n) dynamics of the n-body chain: $M(\theta)v$, $M(\theta)^{-1}v$, $Q$, $\ddot\theta$ and $\lambda_{max}(M)$.
 
 The dense route (`pendax._dynamics`) builds the $n\times n$ matrices of Eqs. (4)–(7) and
 factors $M$ by Cholesky, $O(n^2)$ memory and $O(n^3)$ time. Here the same quantities come
@@ -43,7 +43,13 @@ from jaxtyping import Array, ArrayLike, Float
 from ._damping import damping_forces
 from ._pendulum import Pendulum, _mbar
 
-__all__ = ["mass_matrix_solve", "mass_matrix_product", "generalized_forces", "forward_dynamics"]
+__all__ = [
+    "mass_matrix_solve",
+    "mass_matrix_product",
+    "generalized_forces",
+    "forward_dynamics",
+    "largest_mass_eigenvalue",
+]
 
 
 def _generators(p: Pendulum, theta: Array) -> tuple[Array, ...]:
@@ -214,3 +220,55 @@ def forward_dynamics(
     if tau is not None:
         q = q + jnp.asarray(tau, dtype=jnp.float64)
     return _solve_with(gen, q)
+
+
+def _shifted_pivots(gen: tuple[Array, ...], lam: Array) -> Array:
+    r"""The pivots $\tilde d_k$ of $M - \lambda I$ (the tip recursion of `_solve` with the
+    diagonal shifted), bodies $1..n$: $\det(M - \lambda I) = \prod_k \tilde d_k$."""
+    c, s, l, ax, ay, diag = gen
+
+    def backward(carry, x):
+        a, b, e = carry  # X_k = [[a, b], [b, e]]
+        c, s, l, ax, ay, d = x
+        ux, uy = l * c, l * s
+        xux, xuy = a * ux + b * uy, b * ux + e * uy
+        rtx, rty = ax * c - ay * s - xux, ax * s + ay * c - xuy  # r~_k = r_k - X_k u_k
+        dk = d - lam - (ux * xux + uy * xuy)
+        return (a + rtx * rtx / dk, b + rtx * rty / dk, e + rty * rty / dk), dk
+
+    zero = jnp.zeros((), lam.dtype)
+    return jax.lax.scan(backward, (zero, zero, zero), (c, s, l, ax, ay, diag), reverse=True)[1]
+
+
+@jax.jit
+def largest_mass_eigenvalue(p: Pendulum, theta: Float[ArrayLike, " n"]) -> Float[Array, ""]:
+    r"""$\lambda_{max}(M(\theta))$ in $O(n)$, to round-off (as `eigvalsh(mass_matrix)[-1]`).
+
+    Laguerre's iteration on $p(\lambda) = \det(M - \lambda I) = \prod_k \tilde d_k(\lambda)$
+    from $\operatorname{tr} M$ (above every eigenvalue): for a polynomial with real roots it
+    falls monotonically onto the largest one, cubically near it (5-8 iterations from n = 1 to
+    1000). $p'/p = \sum_k \tilde d_k'/\tilde d_k$ and $p''/p$ come from the pivots of the tip
+    recursion (`_shifted_pivots`, the LDLᵀ of the negative definite $M - \lambda I$, stable
+    without pivoting) and their forward derivatives in $\lambda$: no matrix is formed, and nothing
+    overflows. Eq. (53)'s $\lambda_{min}(M_a^{-1})$, which a sweep takes at every step and grid
+    time of every sample.
+    """
+    theta = jnp.asarray(theta, dtype=jnp.float64)
+    gen = _generators(p, theta)
+    n = theta.shape[-1]
+    one = jnp.ones((), theta.dtype)
+    eps = jnp.finfo(theta.dtype).eps
+    top = jnp.sum(gen[-1]) * (1 + 4 * eps)  # tr M >= every eigenvalue of the SPD M
+
+    def laguerre(state):
+        lam, _, k = state
+        pivots = lambda x: _shifted_pivots(gen, x)
+        (d, d1), (_, d2) = jax.jvp(lambda x: jax.jvp(pivots, (x,), (one,)), (lam,), (one,))
+        g = jnp.sum(d1 / d)  # p'/p = sum 1/(lam - lam_i) > 0 right of every root
+        h = jnp.sum((d1 / d) ** 2) - jnp.sum(d2 / d)  # sum 1/(lam - lam_i)^2
+        new = lam - n / (g + jnp.sqrt(jnp.maximum((n - 1) * (n * h - g * g), 0.0)))
+        ok = (g > 0) & (new < lam) & jnp.isfinite(new)  # not at or past the largest root
+        return jnp.where(ok, new, lam), ok & (lam - new > 2 * eps * lam), k + 1
+
+    state = (top, jnp.asarray(True), 0)
+    return jax.lax.while_loop(lambda st: st[1] & (st[2] < 100), laguerre, state)[0]

@@ -8,7 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from ._dynamics import forward_dynamics, mass_matrix
+from ._chain import largest_mass_eigenvalue
+from ._dynamics import forward_dynamics
 from ._pendulum import Pendulum
 from ._uncertainty import UncertaintyModel, paper_uncertainty
 
@@ -33,56 +34,8 @@ def beta_required(
     dq = forward_dynamics(p_actual, theta_a, thetadot_a, Q_c) - forward_dynamics(
         p, theta, thetadot, Q_c
     )
-    lam_max = largest_eigenvalue(mass_matrix(p_actual, theta_a))
+    lam_max = largest_mass_eigenvalue(p_actual, theta_a)
     return (jnp.linalg.norm(dq) + k * jnp.linalg.norm(thetadot_a - thetadot)) * lam_max
-
-
-def largest_eigenvalue(m: Float[Array, "n n"]) -> Float[Array, ""]:
-    r"""The largest eigenvalue of the symmetric `m`, to round-off (as `eigvalsh(m)[-1]`).
-
-    LAPACK's tridiagonal reduction $T$, then Laguerre's iteration on
-    $p(\lambda) = \det(T - \lambda I)$ from Gershgorin's upper bound: for a polynomial with
-    real roots it decreases monotonically to the largest root, cubically near it (4-6
-    iterations on mass matrices of n = 3 ... 1000). $p'/p = \sum_i 1/(\lambda - \lambda_i)$ and
-    $\sum_i 1/(\lambda - \lambda_i)^2$ come from the pivots $q_k = p_k/p_{k-1}$ of the
-    three-term recurrence, so nothing overflows at n = 1000. The sweeps take it at every step
-    and grid time; it replaced a bisection on the Sturm sequence at ~1/3 of its time
-    (`benchmarks/bench_sweep.py`)."""
-    n = m.shape[-1]
-    _, d, e, _ = jax.lax.linalg.tridiagonal(m)
-    zero = jnp.zeros(1, d.dtype)
-    e2 = jnp.concatenate([zero, e * e])  # e2[k] couples rows k - 1 and k
-    radius = jnp.concatenate([jnp.abs(e), zero]) + jnp.concatenate([zero, jnp.abs(e)])
-    eps = jnp.finfo(d.dtype).eps
-    top = jnp.max(d + radius)
-    top = top + 4 * eps * jnp.abs(top)  # strictly above every eigenvalue
-
-    def sums(lam):
-        # G = sum 1/(lam - lam_i) and H = sum 1/(lam - lam_i)^2 from q_k and its derivatives
-        def pivot(carry, x):
-            q, dq, ddq = carry
-            dk, e2k = x
-            r = e2k / q
-            qk = dk - lam - r
-            dqk = r * dq / q - 1.0
-            ddqk = r * (ddq / q - 2.0 * (dq / q) ** 2)
-            return (qk, dqk, ddqk), (dqk / qk, ddqk / qk)
-
-        one, nil = jnp.ones((), d.dtype), jnp.zeros((), d.dtype)
-        _, (g, h) = jax.lax.scan(pivot, (one, nil, nil), (d, e2), unroll=min(n, 16))
-        return jnp.sum(g), jnp.sum(g * g) - jnp.sum(h)
-
-    def laguerre(state):
-        lam, _, k = state
-        g, h = sums(lam)
-        new = lam - n / (g + jnp.sqrt(jnp.maximum((n - 1) * (n * h - g * g), 0.0)))
-        ok = (g > 0) & (new < lam) & jnp.isfinite(new)  # not at or past the largest root
-        return jnp.where(ok, new, lam), ok & (lam - new > 2 * eps * jnp.abs(lam)), k + 1
-
-    lam, _, _ = jax.lax.while_loop(
-        lambda state: state[1] & (state[2] < 100), laguerre, (top, jnp.asarray(True), 0)
-    )
-    return lam
 
 
 @eqx.filter_jit

@@ -18,10 +18,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import random_pendulum
 
 import pendax as px
-from pendax._robust import largest_eigenvalue
 
 ROOT = Path(__file__).resolve().parent.parent
 if str(ROOT) not in sys.path:  # `pytest` (not `python -m pytest`) does not add the root
@@ -150,28 +148,6 @@ def test_batched_paths_use_lapack():
         return solver.step(term, 0.0, 1e-3, y, None, None, False)[0]
 
     assert "getrf" in _lapack_calls(jax.vmap(step), *ys)
-
-
-def test_largest_eigenvalue_is_eigvalsh_s_last():
-    """Eq. (53)'s λ_max(M_a) by tridiagonal reduction and Laguerre's iteration
-    (`largest_eigenvalue`) against `eigvalsh(M)[-1]`: mass matrices of random pendulums at
-    random angles (n = 1, 3, 10, 30, 300), batched; matrices with a repeated or clustered top
-    eigenvalue, and diagonal ones (a zero off-diagonal); to 1e-14 relative (measured
-    ≤ 1.2e-15)."""
-    rng = np.random.default_rng(0)
-    for n, batch in ((1, 16), (3, 16), (10, 16), (30, 16), (300, 2)):
-        p = random_pendulum(rng, n)
-        ms = jax.vmap(lambda th, p=p: px.mass_matrix(p, th))(
-            jnp.asarray(rng.uniform(-3, 3, (batch, n)))
-        )
-        got = jax.jit(jax.vmap(largest_eigenvalue))(ms)
-        np.testing.assert_allclose(got, np.linalg.eigvalsh(np.asarray(ms))[:, -1], rtol=1e-14)
-    q, _ = np.linalg.qr(rng.standard_normal((6, 6)))
-    for top in ([5.0, 5.0], [5.0, 5.0 * (1 - 1e-12)], [5.0, 5.0 * (1 - 1e-8)]):
-        m = q @ np.diag([1.0, 2.0, 3.0, 4.0, *top]) @ q.T
-        np.testing.assert_allclose(largest_eigenvalue(jnp.asarray(m)), max(top), rtol=1e-14)
-    for diag in ([3.0] * 6, [1.0, 5.0, 2.0, 5.0], [0.5]):
-        assert float(largest_eigenvalue(jnp.diag(jnp.asarray(diag)))) == max(diag)
 
 
 def test_the_platform_check_passes_on_the_pinned_jaxlib():
