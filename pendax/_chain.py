@@ -247,11 +247,12 @@ def largest_mass_eigenvalue(p: Pendulum, theta: Float[ArrayLike, " n"]) -> Float
     Laguerre's iteration on $p(\lambda) = \det(M - \lambda I) = \prod_k \tilde d_k(\lambda)$
     from $\operatorname{tr} M$ (above every eigenvalue): for a polynomial with real roots it
     falls monotonically onto the largest one, cubically near it (at most 8 iterations on the
-    pendulums of n = 1 ... 1000 tested, 4.5 on average over a sweep's grid states). $p'/p = \sum_k \tilde d_k'/\tilde d_k$ and $p''/p$ come from the pivots of the tip
+    pendulums of n = 1 ... 1000 tested, 4.5 on average over a sweep's grid states).
+    $p'/p = \sum_k \tilde d_k'/\tilde d_k$ and $p''/p$ come from the pivots of the tip
     recursion (`_shifted_pivots`, the LDLᵀ of the negative definite $M - \lambda I$, stable
-    without pivoting) and their forward derivatives in $\lambda$: no matrix is formed, and nothing
-    overflows. Eq. (53)'s $\lambda_{min}(M_a^{-1})$, which a sweep takes at every step and grid
-    time of every sample.
+    without pivoting) and their forward derivatives in $\lambda$: no matrix is formed, and
+    nothing overflows. Eq. (53)'s $\lambda_{min}(M_a^{-1})$, which a sweep takes at every step
+    and grid time of every sample.
     """
     theta = jnp.asarray(theta, dtype=jnp.float64)
     gen = _generators(p, theta)
