@@ -130,8 +130,8 @@ def _lapack_calls(fn, *args) -> set[str]:
 def test_batched_paths_use_lapack():
     """The vmapped closed loop and Rosenbrock step factorise with LAPACK (no plain-XLA loops):
     Cholesky for M (the dense route; the O(n) route has no factorisation), LU for the stage
-    matrix, the tridiagonal reduction for Eq. (53)'s largest eigenvalue (then bisection on the
-    one eigenvalue; no full eigh)."""
+    matrix; Eq. (53)'s largest eigenvalue takes none (the O(n) recursion on M - λI: no
+    tridiagonal reduction, no eigh)."""
     case = px.paper_case("i", n=3)
     C = case.controller
     dense = px.LyapunovController(C.V, C.N, C.delta, C.guard, method="dense")
@@ -139,7 +139,7 @@ def test_batched_paths_use_lapack():
     rng = np.random.default_rng(0)
     ys = tuple(jnp.asarray(rng.uniform(-1, 1, (8, 3))) for _ in range(4))
     obs = jax.vmap(lambda *y: loop.observe(0.0, y, None)["beta_required"])
-    assert _lapack_calls(obs, *ys) == {"potrf", "sytrd"}
+    assert _lapack_calls(obs, *ys) == {"potrf"}
 
     solver = px.Rodas5P()
     term = diffrax.ODETerm(loop)
