@@ -1,6 +1,7 @@
-"""The largest eigenvalue as `pendax._robust.largest_eigenvalue` computed it before Laguerre's
-iteration (kept as the baseline of `bench_sweep`'s λ_max row): LAPACK's tridiagonal reduction,
-then JAX's bisection on the Sturm sequence for that one eigenvalue."""
+"""Eq. (53)'s largest eigenvalue as pendax computed it before the O(n) route
+(`pendax._chain.largest_mass_eigenvalue`), kept as the baseline of `bench_sweep`'s λ_max row:
+of the formed mass matrix, LAPACK's tridiagonal reduction, then JAX's bisection on the Sturm
+sequence for that one eigenvalue."""
 
 from __future__ import annotations
 

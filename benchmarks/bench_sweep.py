@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._harness import record
+from ._harness import interleaved_medians, record
 
 NAME = "sweep"
 
@@ -120,7 +120,6 @@ def _eigenvalue_times(px, case, model, reps: int) -> tuple[float, float, float]:
     from pendax._distributed import LANES
 
     from ._bisection_eigenvalue import largest_eigenvalue_bisection
-    from ._harness import interleaved_medians
 
     p = case.p
     nominal = px.solve_nominal_dense(p, case.controller, case.theta0, 25.0, 1e-10, 1e-12)

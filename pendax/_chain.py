@@ -96,6 +96,22 @@ def _product(gen: tuple[Array, ...], v: Array) -> Array:
     return diag * v + ux * ax + uy * ay + rx * bx + ry * by
 
 
+def _eliminate(X, c, s, l, ax, ay, d):
+    r"""One step of the tip recursion at body $k$ (module docstring), $d = m_{kk}$: from
+    $X_k$ = `(a, b, e)` ($[[a, b], [b, e]]$), $u_k$, $\tilde r_k = r_k - X_k u_k$, the pivot
+    $\tilde d_k = d - u_k\cdot X_k u_k$, its inverse, $g = \tilde r_k/\tilde d_k$ and
+    $X_{k-1} = X_k + \tilde r_k g^T$. Returns `(X_{k-1}, (ux, uy, rtx, rty, d~, 1/d~, gx, gy))`."""
+    a, b, e = X
+    ux, uy = l * c, l * s
+    rx, ry = ax * c - ay * s, ax * s + ay * c
+    xux, xuy = a * ux + b * uy, b * ux + e * uy
+    rtx, rty = rx - xux, ry - xuy
+    dk = d - (ux * xux + uy * xuy)
+    inv = 1.0 / dk
+    gx, gy = rtx * inv, rty * inv
+    return (a + rtx * gx, b + rtx * gy, e + rty * gy), (ux, uy, rtx, rty, dk, inv, gx, gy)
+
+
 def _solve(gen: tuple[Array, ...], v: Array) -> Array:
     r"""$M^{-1} v$ for `v` of shape `(n, k)`: the tip-to-pivot $U\tilde D U^T$ recursion.
 
@@ -107,17 +123,11 @@ def _solve(gen: tuple[Array, ...], v: Array) -> Array:
     zero = jnp.zeros((), v.dtype)
 
     def backward(carry, x):
-        a, b, e, sx, sy = carry  # X_k = [[a, b], [b, e]]; s_k = sum_{j>k} r~_j y_j
+        a, b, e, sx, sy = carry  # s_k = sum_{j>k} r~_j y_j
         c, s, l, ax, ay, d, vk = x
-        ux, uy = l * c, l * s
-        rx, ry = ax * c - ay * s, ax * s + ay * c
-        xux, xuy = a * ux + b * uy, b * ux + e * uy
-        rtx, rty = rx - xux, ry - xuy  # r~_k = r_k - X_k u_k
-        inv = 1.0 / (d - (ux * xux + uy * xuy))  # 1 / d~_k
-        gx, gy = rtx * inv, rty * inv
+        X, (ux, uy, rtx, rty, _, inv, gx, gy) = _eliminate((a, b, e), c, s, l, ax, ay, d)
         y = (vk - (ux * sx + uy * sy)) * inv  # (U^{-1} v)_k / d~_k
-        carry = (a + rtx * gx, b + rtx * gy, e + rty * gy, sx + rtx * y, sy + rty * y)
-        return carry, (gx, gy, y)
+        return (*X, sx + rtx * y, sy + rty * y), (gx, gy, y)
 
     init = (zero, zero, zero, jnp.zeros(k, v.dtype), jnp.zeros(k, v.dtype))
     _, (gx, gy, y) = jax.lax.scan(backward, init, (c, s, l, ax, ay, diag, v), reverse=True)
@@ -227,14 +237,10 @@ def _shifted_pivots(gen: tuple[Array, ...], lam: Array) -> Array:
     diagonal shifted), bodies $1..n$: $\det(M - \lambda I) = \prod_k \tilde d_k$."""
     c, s, l, ax, ay, diag = gen
 
-    def backward(carry, x):
-        a, b, e = carry  # X_k = [[a, b], [b, e]]
+    def backward(X, x):
         c, s, l, ax, ay, d = x
-        ux, uy = l * c, l * s
-        xux, xuy = a * ux + b * uy, b * ux + e * uy
-        rtx, rty = ax * c - ay * s - xux, ax * s + ay * c - xuy  # r~_k = r_k - X_k u_k
-        dk = d - lam - (ux * xux + uy * xuy)
-        return (a + rtx * rtx / dk, b + rtx * rty / dk, e + rty * rty / dk), dk
+        X, (_, _, _, _, dk, _, _, _) = _eliminate(X, c, s, l, ax, ay, d - lam)
+        return X, dk
 
     zero = jnp.zeros((), lam.dtype)
     return jax.lax.scan(backward, (zero, zero, zero), (c, s, l, ax, ay, diag), reverse=True)[1]
