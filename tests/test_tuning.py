@@ -232,16 +232,18 @@ def test_robust_objective_is_the_mean_over_its_actual_pendulums():
     round-off: the batched program is its own compilation; the nominal term is the same in
     both), and its gradient the mean of theirs."""
     w = {"track": 1.0, "Qu": 1.0, "effort": 1.0}
-    batch = tu.make_problem("i", N, T, uncertain=True, samples=2, seed=1)
+    batch = tu.make_problem("i", N, T, uncertain=True, samples=2, seed=1, **TIGHT)
     gm = tu.GainMap()
     z = gm.to_z({"k": 8.0, "eps": 1.0, "beta": 10.0})
-    (v, aux), g = tu.value_and_grad(batch, w, gm)(z)
+    # `extra` as in the `uncertain` fixture's tests (0 here): the single problems are that
+    # fixture's program, compiled once for the module
+    (v, aux), g = tu.value_and_grad(batch, w, gm, extra=_nan_if_flagged)(z)
     assert bool(aux["ok"])
     singles = []
     for i in range(2):
         pa = jax.tree_util.tree_map(lambda x, i=i: x[i], batch.p_actual)
-        one = tu.make_problem("i", N, T, uncertain=True, p_actual=pa)
-        singles.append(tu.value_and_grad(one, w, gm)(z))
+        one = tu.make_problem("i", N, T, uncertain=True, p_actual=pa, **TIGHT)
+        singles.append(tu.value_and_grad(one, w, gm, extra=_nan_if_flagged)(z))
     assert float(v) == pytest.approx(np.mean([float(s[0][0]) for s in singles]), rel=1e-10)
     for term in ("track", "Qu", "effort"):
         mean = np.mean([float(s[0][1]["terms"][term]) for s in singles])
