@@ -61,6 +61,7 @@ def test_what_cannot_be_keyed_runs_plainly(tmp_path, monkeypatch):
     np.testing.assert_array_equal(out, jnp.sin(jnp.arange(3.0)))
 
 
+@pytest.mark.slow  # a paper-size or CLI compile: not in `make test-fast`
 def test_an_exported_solve_is_the_uncached_solve(tmp_path, monkeypatch):
     """Case (i) at n = 3 (the dense route) through t* and the hand-over: exported by this
     process, loaded again from the file (as a later process does) and plain. Exported and
