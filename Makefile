@@ -9,7 +9,12 @@ ARGS ?=
 # except the modules marked `xdist_group`, whose module-scoped solves run once on one worker);
 # `make test JOBS=0` runs in one process
 JOBS ?= auto
-PYTEST := $(PY) -m pytest $(if $(filter 0,$(JOBS)),,-n $(JOBS) --dist loadgroup)
+# the suite's compilation cache, kept between runs (tests/conftest.py): a second run loads the
+# programs whose code did not change instead of compiling them; `make test SUITE_CACHE=` runs
+# with a fresh one, as on a fresh clone (CI)
+SUITE_CACHE ?= .cache/suite-xla
+PYTEST := $(if $(SUITE_CACHE),PENDAX_SUITE_CACHE=$(abspath $(SUITE_CACHE))) $(PY) -m pytest \
+	$(if $(filter 0,$(JOBS)),,-n $(JOBS) --dist loadgroup)
 # pip constraints for the venv: the measured-good jax/jaxlib that `make test` (and so CI) runs;
 # `make venv CONSTRAINTS=` installs the newest releases pyproject.toml allows instead
 CONSTRAINTS ?= constraints.txt
@@ -89,4 +94,4 @@ bench-quick: venv
 	$(PY) -m benchmarks --quick $(ARGS)
 
 clean:
-	rm -rf $(VENV) results .pytest_cache site docs/notebooks .cache/mkdocs-jupyter
+	rm -rf $(VENV) results .pytest_cache site docs/notebooks .cache/mkdocs-jupyter .cache/suite-xla

@@ -8,12 +8,19 @@ import tempfile
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 
-# One fresh compilation cache per test session, shared by the xdist workers, the CLI
-# subprocesses and the notebook kernels (they inherit the environment): a program the suite
-# runs in several processes compiles once. Fresh, so a test that times a compile times one.
+# One compilation cache per test session, shared by the xdist workers, the CLI subprocesses
+# and the notebook kernels (they inherit the environment): a program the suite runs in several
+# processes compiles once. Fresh (a temporary folder, removed at the end) unless
+# PENDAX_SUITE_CACHE names a folder, as `make test` and `make test-fast` do (.cache/suite-xla,
+# kept between runs: a program whose code did not change is loaded, not compiled again; XLA's
+# key is the program itself, pendax's exported solves are keyed by pendax's sources).
 _OWN_CACHE = "PENDAX_SUITE_CACHE" not in os.environ
 if _OWN_CACHE:  # the first process of the session (the xdist controller, or the only one)
     os.environ["PENDAX_SUITE_CACHE"] = tempfile.mkdtemp(prefix="pendax-suite-xla-")
+else:
+    os.makedirs(os.environ["PENDAX_SUITE_CACHE"], exist_ok=True)
+    # a kept folder is bounded: JAX drops the least recently used programs beyond 4 GiB
+    os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(4 << 30))
 os.environ["PENDAX_CACHE_DIR"] = os.environ["JAX_COMPILATION_CACHE_DIR"] = os.environ[
     "PENDAX_SUITE_CACHE"
 ]
