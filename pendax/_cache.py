@@ -19,8 +19,7 @@ the call runs as plain `eqx.filter_jit` instead. The key knows pendax by its sou
 by what a process patches at run time: turn the cache off in a process that replaces pendax's
 functions. XLA's cache never changes a result. An exported solve holds diffrax's argument
 checks as NaN selects instead of host callbacks (`_runtime_checks_as_nan`), which XLA may round
-differently in the last bits: bit for bit in case (i) at n = 10 (the O(n) route), 9e-13 rad
-apart at n = 3 (the dense route).
+differently in the last bits: bit for bit in case (i) at n = 10, 9e-13 rad apart at n = 3.
 
 The `pendax` command enables both by default in `cache_dir()`; `--no-cache` or
 `PENDAX_NO_CACHE=1` turn them off. Library users call `enable_compilation_cache()` once,

@@ -2,6 +2,7 @@
 diffrax's own tests, so that no implicit promotion hides in pendax."""
 
 import gc
+import importlib.util
 import os
 import shutil
 import tempfile
@@ -19,8 +20,10 @@ if _OWN_CACHE:  # the first process of the session (the xdist controller, or the
     os.environ["PENDAX_SUITE_CACHE"] = tempfile.mkdtemp(prefix="pendax-suite-xla-")
 else:
     os.makedirs(os.environ["PENDAX_SUITE_CACHE"], exist_ok=True)
-    # a kept folder is bounded: JAX drops the least recently used programs beyond 4 GiB
-    os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(4 << 30))
+    # a kept folder is bounded: JAX drops the least recently used programs beyond 4 GiB (its
+    # eviction needs `filelock`, a test dependency; without it JAX would turn the cache off)
+    if importlib.util.find_spec("filelock") is not None:
+        os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(4 << 30))
 os.environ["PENDAX_CACHE_DIR"] = os.environ["JAX_COMPILATION_CACHE_DIR"] = os.environ[
     "PENDAX_SUITE_CACHE"
 ]

@@ -69,7 +69,7 @@ def test_a_crashed_write_leaves_no_file(tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
-@pytest.mark.slow  # a paper-size or CLI compile: not in `make test-fast`
+@pytest.mark.slow  # compiles for 13-39 s (measured): not in `make test-fast`
 def test_reproduce_writes_metadata_and_no_temporary_files(tmp_path):
     out = tmp_path / "r"
     argv = ["reproduce", "--t1", "0.3", "--no-figures", "--out", str(out), "--quiet"]
@@ -201,7 +201,7 @@ def test_hinges_far_outside_the_body_are_refused():
     px.polygon_body(sq, [0.5, 1.1], [0.5, 0.0], 0.01, 7850.0)  # a lug just outside: fine
 
 
-@pytest.mark.slow  # a paper-size or CLI compile: not in `make test-fast`
+@pytest.mark.slow  # compiles for 13-39 s (measured): not in `make test-fast`
 def test_phases_on_stderr_quiet_silences_them_and_progress_keeps_the_timings(tmp_path, capsys):
     argv = ["reproduce", "--t1", "0.35", "--no-figures"]  # a t1 no other test compiles
     assert main([*argv, "--out", str(tmp_path / "a"), "--progress"]) == 0

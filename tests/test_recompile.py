@@ -56,7 +56,7 @@ def test_a_new_horizon_or_tolerance_reuses_the_compiled_solve(monkeypatch):
     assert int(same.stats["steps"]) == int(first.stats["steps"])
 
 
-@pytest.mark.slow  # a paper-size or CLI compile: not in `make test-fast`
+@pytest.mark.slow  # compiles for 13-39 s (measured): not in `make test-fast`
 def test_the_coupled_solve_takes_a_new_horizon_and_tolerance_without_compiling(monkeypatch):
     p, ctrl, theta0 = _own()
     p_actual = eqx.tree_at(lambda q: (q.m, q.J), p, (p.m * 1.02, p.J * 1.02))
@@ -69,7 +69,7 @@ def test_the_coupled_solve_takes_a_new_horizon_and_tolerance_without_compiling(m
     assert a.t.shape == (31,) and b.t.shape == (26,) and bool(a.success) and bool(b.success)
 
 
-@pytest.mark.slow  # a paper-size or CLI compile: not in `make test-fast`
+@pytest.mark.slow  # compiles for 13-39 s (measured): not in `make test-fast`
 def test_a_sweep_takes_a_new_horizon_and_tolerance_without_compiling(monkeypatch):
     """`pendax.sweep` passes t1, rtol and atol traced to its nominal solve and to its one
     64-lane program: a new horizon or tolerance traces neither again, and each run is of its
@@ -91,7 +91,7 @@ def test_a_sweep_takes_a_new_horizon_and_tolerance_without_compiling(monkeypatch
     assert first.stats["success"].all() and longer.stats["success"].all()
 
 
-@pytest.mark.slow  # a paper-size or CLI compile: not in `make test-fast`
+@pytest.mark.slow  # compiles for 13-39 s (measured): not in `make test-fast`
 def test_a_tuning_objective_takes_a_new_horizon_and_tolerance_without_compiling(monkeypatch):
     """`make_problem` keeps t1, the tolerances and dt0 as arrays of the problem (its save grid
     has `n_save` points whatever t1): `value_and_grad` on one's own pendulum over another

@@ -404,7 +404,7 @@ def test_singular_linear_system_is_reported():
     np.testing.assert_allclose(sol.ys[-1], np.exp(lam) * np.array([1.0, 2.0]), rtol=1.5e-5)
 
 
-@pytest.mark.slow  # a paper-size or CLI compile: not in `make test-fast`
+@pytest.mark.slow  # compiles for 13-39 s (measured): not in `make test-fast`
 def test_scanned_stages_give_the_unrolled_steps_in_the_paper_setting():
     """The stages in one `lax.scan` (how Rodas5P runs) against the same stages written out one
     by one (`benchmarks._unrolled_stages`, the readable route): one step of case (i)'s closed
