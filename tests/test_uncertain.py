@@ -74,15 +74,12 @@ def test_actual_equal_to_nominal(systems):
 # --------------------------------------------------------------------------------------------
 
 # measured (rtol 1e-7, atol 1e-10, SlidingModeController(); steps at 57849ca, with the sliding
-# guard; the rest from before it, the same to 2 digits at 57849ca):
-#   case  max|e_a|   max|ė_a|  max‖s‖    peak|Q_u|/peak|Q_c|  max β_required  steps
-#   (i)   7.2e-11    4.0e-10   1.3e-9    2.49e-3              84.0            228
-#   (ii)  8.1e-11    5.2e-10   1.6e-9    2.39e-3              101.5           229
-#   (iii) 1.9e-10    1.3e-9    3.7e-9    2.47e-3              281.0           241
-MEASURED = {  # max|e_a|, max|ė_a|, max β_required, steps: what docs/uncertain.md quotes
-    "i": (7.2e-11, 4.0e-10, 84.0, 228),
-    "ii": (8.1e-11, 5.2e-10, 101.5, 229),
-    "iii": (1.9e-10, 1.3e-9, 281.0, 241),
+# guard; the rest from before it, the same to 2 digits at 57849ca); docs/uncertain.md quotes
+# e, edot, beta and steps
+MEASURED = {  # max|e_a|, max|ė_a|, max‖s‖, peak|Q_u|/peak|Q_c|, max β_required, steps
+    "i": dict(e=7.2e-11, edot=4.0e-10, s=1.3e-9, qu_ratio=2.49e-3, beta=84.0, steps=228),
+    "ii": dict(e=8.1e-11, edot=5.2e-10, s=1.6e-9, qu_ratio=2.39e-3, beta=101.5, steps=229),
+    "iii": dict(e=1.9e-10, edot=1.3e-9, s=3.7e-9, qu_ratio=2.47e-3, beta=281.0, steps=241),
 }
 
 
@@ -96,19 +93,20 @@ def test_paper_uncertain_bounds(paper_runs, case):
     assert np.all(np.isfinite(e)) and np.all(np.isfinite(edot))
     assert e.max() <= float(smc.bound_e) == pytest.approx(1e-5)
     assert edot.max() <= float(smc.bound_edot) == pytest.approx(2e-4)
+    m = MEASURED[case]
     assert _norm_s(res).max() <= 1e-4
     # errors are far inside the bounds (≈ 1e-10, at the absolute tolerance): within 5x of the
     # measured values above (docs/uncertain.md: 7.2e-11 and 4.0e-10 in case i)
-    e_max, edot_max, _, steps = MEASURED[case]
-    assert e.max() <= 5 * e_max, e.max()
-    assert edot.max() <= 5 * edot_max, edot.max()
-    assert int(res.stats["steps"]) <= 1.5 * steps, int(res.stats["steps"])
+    assert e.max() <= 5 * m["e"], e.max()
+    assert edot.max() <= 5 * m["edot"], edot.max()
+    assert _norm_s(res).max() <= 5 * m["s"], _norm_s(res).max()
+    assert int(res.stats["steps"]) <= 1.5 * m["steps"], int(res.stats["steps"])
     # the actual system reaches the target too
     assert np.max(np.abs(np.asarray(res.theta_a[-1]) - CASES[case])) < 1e-3
-    # Q_u is a small correction on top of Q_c
+    # Q_u is a small correction on top of Q_c, and it is doing something (the densities differ
+    # by up to 2 %): within 2x of the measured 2.4-2.5e-3 either way
     ratio = np.abs(np.asarray(res.Q_u)).max() / np.abs(np.asarray(res.Q_c)).max()
-    assert ratio < 0.05, ratio
-    assert ratio > 1e-4  # it is doing something: the densities differ by up to 2 %
+    assert m["qu_ratio"] / 2 <= ratio <= 2 * m["qu_ratio"], ratio
 
 
 @pytest.mark.parametrize("case", CASES)
@@ -118,7 +116,7 @@ def test_beta_certificate_paper(paper_runs, systems, case):
     assert np.all(np.isfinite(br))
     # measured (case i, ii, iii): 84.0, 101.5, 281.0, so β = 1e5 is 350-1200x what Eq. (53)
     # asks (docs/uncertain.md: about 84, 100 and 280); held to 5 %
-    assert br.max() == pytest.approx(MEASURED[case][2], rel=0.05), br.max()
+    assert br.max() == pytest.approx(MEASURED[case]["beta"], rel=0.05), br.max()
     # the per-instant function agrees with the stored series
     p, pa, _ = systems
     j = int(np.argmax(br))
