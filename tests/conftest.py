@@ -18,12 +18,11 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 _OWN_CACHE = "PENDAX_SUITE_CACHE" not in os.environ
 if _OWN_CACHE:  # the first process of the session (the xdist controller, or the only one)
     os.environ["PENDAX_SUITE_CACHE"] = tempfile.mkdtemp(prefix="pendax-suite-xla-")
-else:
-    os.makedirs(os.environ["PENDAX_SUITE_CACHE"], exist_ok=True)
-    # a kept folder is bounded: JAX drops the least recently used programs beyond 4 GiB (its
-    # eviction needs `filelock`, a test dependency; without it JAX would turn the cache off)
-    if importlib.util.find_spec("filelock") is not None:
-        os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(4 << 30))
+os.makedirs(os.environ["PENDAX_SUITE_CACHE"], exist_ok=True)
+# bounded: JAX drops the least recently used programs beyond 4 GiB (its eviction needs
+# `filelock`, a test dependency; without it JAX would turn the cache off)
+if importlib.util.find_spec("filelock") is not None:
+    os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(4 << 30))
 os.environ["PENDAX_CACHE_DIR"] = os.environ["JAX_COMPILATION_CACHE_DIR"] = os.environ[
     "PENDAX_SUITE_CACHE"
 ]

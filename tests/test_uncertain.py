@@ -93,13 +93,13 @@ def test_paper_uncertain_bounds(paper_runs, case):
     assert np.all(np.isfinite(e)) and np.all(np.isfinite(edot))
     assert e.max() <= float(smc.bound_e) == pytest.approx(1e-5)
     assert edot.max() <= float(smc.bound_edot) == pytest.approx(2e-4)
-    m = MEASURED[case]
-    assert _norm_s(res).max() <= 1e-4
+    m, s_max = MEASURED[case], _norm_s(res).max()
+    assert s_max <= 1e-4
     # errors are far inside the bounds (≈ 1e-10, at the absolute tolerance): within 5x of the
     # measured values above (docs/uncertain.md: 7.2e-11 and 4.0e-10 in case i)
     assert e.max() <= 5 * m["e"], e.max()
     assert edot.max() <= 5 * m["edot"], edot.max()
-    assert _norm_s(res).max() <= 5 * m["s"], _norm_s(res).max()
+    assert s_max <= 5 * m["s"], s_max
     assert int(res.stats["steps"]) <= 1.5 * m["steps"], int(res.stats["steps"])
     # the actual system reaches the target too
     assert np.max(np.abs(np.asarray(res.theta_a[-1]) - CASES[case])) < 1e-3
