@@ -162,17 +162,31 @@ def test_solvers_work_precision_tiny(tmp_path):
     assert (tmp_path / "solvers_hires.png").stat().st_size > 10_000
 
 
-def test_cvode_baseline_nominal_short():
-    """scikit-sundae's CVODE on case (i) for 0.5 s: finishes, counts sanely, V = V0 e^{-t}."""
+def test_cvode_baseline_nominal_across_t_star():
+    """scikit-sundae's CVODE at max order 2 on case (i) for 1 s (through A = 0 at t* ≈ 0.65 s):
+    finishes, its counters are consistent, V = V0 e^{-t}. Measured (scikit-sundae 1.2.0): 2,821
+    steps, 66 Jacobians, 195 LU, V within 2.5e-6."""
     pytest.importorskip("sksundae")
     from benchmarks.baselines import cvode_baseline as cb
 
-    r = cb.solve_nominal("i", t_end=0.5, max_order=2)
+    r = cb.solve_nominal("i", t_end=1.0, max_order=2)
     assert r["success"], r["message"]
-    assert r["t"][-1] == pytest.approx(0.5) and r["t_reached"] == pytest.approx(0.5)
-    assert 0 < r["n_steps"] < 10_000 and r["nfev"] >= r["n_steps"]
+    assert r["t"][-1] == pytest.approx(1.0) and r["t_reached"] == pytest.approx(1.0)
+    assert 2000 < r["n_steps"] < 4000 and r["nfev"] >= r["n_steps"], r["n_steps"]
     assert 1 <= r["njev"] <= r["nlu"] <= r["n_steps"], (r["njev"], r["nlu"])
-    assert r["nfev_total"] >= r["nfev"] and 1 <= r["last_order"] <= 2
+    assert r["nfev_total"] >= r["nfev"] and r["last_order"] == 2
     assert r["n_err_test_fails"] >= 0 and r["last_step"] > 0
-    # max |V / (V0 e^{-t}) - 1|; not measured on this machine (scikit-sundae not installed)
-    assert r["V_dev_rel"] < 1e-3, r["V_dev_rel"]
+    assert r["V_dev_rel"] < 1e-5, r["V_dev_rel"]
+
+
+def test_cvode_default_order_succeeds_with_the_wrong_v():
+    """docs/paper-notes.md, 'Solver experience': CVODE at its default max order 5 reports
+    success on case (i) over 25 s while V(t) leaves V0 e^{-t} (measured: V / (V0 e^{-t}) - 1 =
+    3.45 from t = 20 s, 1.2e-4 at 15 s)."""
+    pytest.importorskip("sksundae")
+    from benchmarks.baselines import cvode_baseline as cb
+
+    r = cb.solve_nominal("i", t_end=25.0, max_order=5)
+    assert r["success"] and r["t_reached"] == pytest.approx(25.0), r["message"]
+    assert 1.0 < r["V_dev_rel"] < 10.0, r["V_dev_rel"]
+    assert abs(r["V_rel_at"][5.0]) < 5e-4, r["V_rel_at"]
