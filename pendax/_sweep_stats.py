@@ -172,15 +172,11 @@ class SweepChunk:
 
 
 @dataclasses.dataclass
-class SweepStats:
-    """Running reductions of a sweep, updated chunk by chunk (`add`): everything `summary()` and
-    `pendax.plots.plot_sweep` need, with no per-sample array (what a streamed sweep returns).
-    Counts, maxima, the first `FAILED_KEPT` failures and the worst (successful) sample are
-    exact; quantiles come from the `LogHistogram`s of `HISTOGRAMS`, the bands over time from the
-    `LogEnvelope`s of `ENVELOPES` (over the successful samples). A failed sample counts as out
-    of bounds and is never the worst sample (`worst_sample` is None if none succeeded). `total`
-    is the sweep's planned sample count; a `SweepStats` with `samples < total` is a checkpoint
-    that `sweep(..., resume=)` continues (it pickles)."""
+class _SweepRun:
+    """What `SweepStats` and `SweepResult` both carry besides the samples: the Eq. (45) bounds
+    `bound_e`, `bound_edot` and the add-on's `beta`, `eps` the sweep checked; the wall time
+    (compilation included), devices, processes and lanes it ran on; the time and sample count
+    of its first round (compilation included), from which the steady rate is taken."""
 
     bound_e: float
     bound_edot: float
@@ -192,6 +188,19 @@ class SweepStats:
     lanes: int = 0
     first_round_s: float = 0.0
     first_round_samples: int = 0
+
+
+@dataclasses.dataclass
+class SweepStats(_SweepRun):
+    """Running reductions of a sweep, updated chunk by chunk (`add`): everything `summary()` and
+    `pendax.plots.plot_sweep` need, with no per-sample array (what a streamed sweep returns).
+    Counts, maxima, the first `FAILED_KEPT` failures and the worst (successful) sample are
+    exact; quantiles come from the `LogHistogram`s of `HISTOGRAMS`, the bands over time from the
+    `LogEnvelope`s of `ENVELOPES` (over the successful samples). A failed sample counts as out
+    of bounds and is never the worst sample (`worst_sample` is None if none succeeded). `total`
+    is the sweep's planned sample count; a `SweepStats` with `samples < total` is a checkpoint
+    that `sweep(..., resume=)` continues (it pickles)."""
+
     samples: int = 0
     succeeded: int = 0
     within_bounds: int = 0
@@ -210,9 +219,8 @@ class SweepStats:
     def of(cls, result: SweepResult) -> SweepStats:
         """The reductions of an in-memory result (its arrays taken as one chunk)."""
         r = result
-        stats = cls(r.bound_e, r.bound_edot, r.beta, r.eps, r.wall_time_s, r.devices, r.processes,
-                    r.lanes, r.first_round_s, r.first_round_samples)  # fmt: skip
-        stats.total = r.samples
+        run = {f.name: getattr(r, f.name) for f in dataclasses.fields(_SweepRun)}
+        stats = cls(**run, total=r.samples)
         stats.add(SweepChunk(0, r.params, r.stats, r.series, r.times))
         return stats
 
@@ -309,8 +317,8 @@ class SweepStats:
         }
 
 
-@dataclasses.dataclass(frozen=True)
-class SweepResult:
+@dataclasses.dataclass(kw_only=True)
+class SweepResult(_SweepRun):
     """Per-sample results of a sweep (NumPy arrays of length `samples`) and what produced them.
 
     `params[name]` `(samples, n)`: the sampled parameters; `stats[name]` `(samples,)`:
@@ -323,16 +331,6 @@ class SweepResult:
 
     params: dict
     stats: dict
-    bound_e: float
-    bound_edot: float
-    beta: float
-    eps: float
-    wall_time_s: float
-    devices: int
-    processes: int
-    lanes: int = 0
-    first_round_s: float = 0.0
-    first_round_samples: int = 0
     series: dict = dataclasses.field(default_factory=dict)
     times: np.ndarray | None = None
 

@@ -294,9 +294,9 @@ def _run(p, controller, smc, theta0, samples, draw, sink=None, checkpoint=None, 
                                         **kwargs)  # fmt: skip
         cat = lambda name: {k: np.concatenate([getattr(c, name)[k] for c in parts])
                             for k in getattr(parts[0], name)}  # fmt: skip
-        return SweepResult(cat("params"), cat("stats"), **bounds, wall_time_s=wall, devices=nd,
-                           processes=jax.process_count(), lanes=lanes, first_round_s=first[0],
-                           first_round_samples=first[1], series=cat("series"),
+        return SweepResult(**bounds, wall_time_s=wall, devices=nd, processes=jax.process_count(),
+                           lanes=lanes, first_round_s=first[0], first_round_samples=first[1],
+                           params=cat("params"), stats=cat("stats"), series=cat("series"),
                            times=parts[0].times)  # fmt: skip
     if resume is None:
         stats = SweepStats(**bounds, processes=jax.process_count(), total=samples)

@@ -40,7 +40,7 @@ def test_sweep_histograms_count_on_integer_ticks():
         "max_abs_e": rng.uniform(1e-11, 1e-10, k), "max_abs_edot": rng.uniform(1e-10, 1e-9, k),
         "beta_required": rng.uniform(50, 100, k),
     }  # fmt: skip
-    res = px.SweepResult({}, stats, 1e-5, 2e-4, 1e5, 1e-4, 1.0, 1, 1)
+    res = px.SweepResult(1e-5, 2e-4, 1e5, 1e-4, 1.0, 1, 1, params={}, stats=stats)
     fig = plots.plot_sweep(res)
     _labelled(fig)
     fig.canvas.draw()
@@ -297,7 +297,7 @@ def test_lyapunov_and_sweep_figures_draw_cleanly(strict):
         "max_abs_edot": rng.uniform(1e-10, 1e-9, samples),
         "beta_required": rng.uniform(50, 100, samples),
     }  # fmt: skip
-    res = px.SweepResult({}, stats, 1e-5, 2e-4, 1e5, 1e-4, 1.0, 1, 1)
+    res = px.SweepResult(1e-5, 2e-4, 1e5, 1e-4, 1.0, 1, 1, params={}, stats=stats)
     fig = plots.plot_sweep(res)
     assert sum(ax.patches[0].get_data()[0].sum() for ax in fig.axes) == 3 * samples
     _done(fig)

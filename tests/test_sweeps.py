@@ -142,7 +142,9 @@ def test_summary_agrees_with_its_samples(small):
         stats.add(c)
     cat = lambda name: {k: np.concatenate([getattr(c, name)[k] for c in chunks])
                         for k in getattr(chunks[0], name)}  # fmt: skip
-    mem = _sweeps.SweepResult(cat("params"), cat("stats"), be, bd, 1e5, 1e-4, 1.0, 1, 1)
+    mem = _sweeps.SweepResult(
+        be, bd, 1e5, 1e-4, 1.0, 1, 1, params=cat("params"), stats=cat("stats")
+    )
     for s in (stats.summary(), mem.summary()):
         assert s["within_bounds_fraction"] == flags.mean() == 0.5
         assert s["failed"] == 2 and [f["index"] for f in s["failed_samples"]] == [1, 5]
