@@ -129,9 +129,13 @@ def test_sweep_writes_the_report(tmp_path, capsys, monkeypatch):
               "samples_per_second", "first_round_s", "steady_samples_per_second",
               "devices"):  # fmt: skip
         assert k in s, k
-    # two rounds of chunks (3 + 2 samples): the first holds the nominal solve and the compile
+    # two rounds of chunks (3 + 2 samples): the first holds the nominal solve and the compile,
+    # the steady rate is the second's (not compared with the overall rate: with the suite's kept
+    # compilation cache the first round compiles nothing and the two are within noise)
     assert 0 < s["first_round_s"] < s["wall_time_s"]
-    assert s["steady_samples_per_second"] > s["samples_per_second"]
+    steady = 2 / (s["wall_time_s"] - s["first_round_s"])
+    assert s["steady_samples_per_second"] == pytest.approx(steady, rel=1e-12)
+    assert s["samples_per_second"] == pytest.approx(5 / s["wall_time_s"], rel=1e-12)
     z = np.load(out / "samples.npy", mmap_mode="r")
     assert isinstance(z, np.memmap) and z.shape == (5,)
     assert s["samples"] == 5 and s["succeeded"] == int(z["success"].sum()) == 5
