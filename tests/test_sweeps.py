@@ -522,3 +522,30 @@ def test_recording_gives_diffrax_saveat_numbers_in_the_paper_setting():
             np.testing.assert_allclose(new[k], ref[k], rtol=1e-12, atol=0, err_msg=k)
         else:
             np.testing.assert_array_equal(new[k], ref[k], err_msg=k)
+
+
+def test_the_sweeps_pages_harder_uncertainty_in_its_setting():
+    """docs/sweeps.md, 'Harder uncertainty' (the sweeps notebook's hardest model: density
+    7850 ± 50 %, lengths ± 20 %; 16 samples, seed 1, case (i), 25 s). Measured: β required at
+    most 1.77e4 (below the paper's 1e5); at β = 1e4 the certificate covers 9 of 16 samples and
+    all 16 stay within the Eq. (45) bounds; max |e_a| = 8.56e-4 / β from β = 1e5 down to 10;
+    every sample within the bounds at β = 100, 2 at 30, none at 10; no solve fails."""
+    case = px.paper_case("i")
+    hard = px.UncertaintyModel(
+        {"density": px.Uniform(3925.0, 11775.0), "l": px.Uniform(case.p.l * 0.8, case.p.l * 1.2)}
+    )
+    seen = {}
+    for beta in (1e5, 1e4, 100.0, 30.0, 10.0):
+        smc = px.SlidingModeController(k=10.0, eps=1e-4, beta=beta)
+        st = px.sweep(case.p, case.controller, smc, case.theta0, hard, 16, seed=1, t1=25.0,
+                      progress=False).stats  # fmt: skip
+        assert st["success"].all(), beta
+        met = st["beta_required"] <= beta
+        assert st["within_bounds"][met].all(), beta  # Eq. (53) is sufficient
+        seen[beta] = (met.mean(), st["within_bounds"].mean(), st["max_abs_e"].max())
+        assert st["max_abs_e"].max() * beta == pytest.approx(8.56e-4, rel=0.1), beta
+        if beta == 1e5:
+            assert st["beta_required"].max() == pytest.approx(1.77e4, rel=0.1)
+    assert seen[1e5][:2] == (1.0, 1.0)
+    assert 0.25 < seen[1e4][0] < 0.85 and seen[1e4][1] == 1.0, seen[1e4]
+    assert seen[100.0][1] == 1.0 and 0 < seen[30.0][1] < 0.5 and seen[10.0][1] == 0.0, seen
