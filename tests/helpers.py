@@ -1,8 +1,21 @@
 """Helpers shared by the tests (import as `from helpers import ...`)."""
 
 import numpy as np
+import pytest
 
 import pendax
+
+
+def slow_after(keep, values, ids=None):
+    """`values` for `pytest.mark.parametrize` with those after the first `keep` marked `slow`:
+    `make test-fast` runs the first `keep` (the small sizes, the default solver), `make test`
+    every one. A tuple is one case of several arguments."""
+    ids = [None] * len(values) if ids is None else ids
+    return [
+        pytest.param(*(v if isinstance(v, tuple) else (v,)), id=i,
+                     marks=() if k < keep else pytest.mark.slow)
+        for k, (v, i) in enumerate(zip(values, ids, strict=True))
+    ]  # fmt: skip
 
 
 def rel_err(a, b) -> float:

@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import random_pendulum
+from helpers import random_pendulum, slow_after
 
 import pendax as px
 from pendax import _chain
@@ -67,7 +67,7 @@ def random_state(rng, n, k=4):
     return th, thd, tau, V
 
 
-@pytest.mark.parametrize("n", SIZES)
+@pytest.mark.parametrize("n", slow_after(4, SIZES))
 def test_values_match_dense_route(rng, n):
     p = random_pendulum(rng, n, damped=True)
     th, thd, tau, V = random_state(rng, n)
@@ -122,7 +122,7 @@ def test_largest_mass_eigenvalue_is_eigvalsh_s_last(rng):
         np.testing.assert_allclose(got, np.linalg.eigvalsh(ms)[:, -1], rtol=1e-14)
 
 
-@pytest.mark.parametrize("n", SIZES)
+@pytest.mark.parametrize("n", slow_after(4, SIZES))
 def test_jvps_match_dense_route(rng, n):
     p = random_pendulum(rng, n, damped=True)
     th, thd, tau, V = random_state(rng, n, k=3)

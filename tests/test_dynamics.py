@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import random_pendulum, rel_err
+from helpers import random_pendulum, rel_err, slow_after
 
 import pendax as px
 
@@ -40,7 +40,7 @@ def euler_lagrange_terms(p, theta, thetadot):
     return M, h
 
 
-@pytest.mark.parametrize("n", [1, 2, 3, 5, 8, 12])
+@pytest.mark.parametrize("n", slow_after(4, [1, 2, 3, 5, 8, 12]))
 def test_M_S_F_against_lagrangian(rng, n):
     for _ in range(3):
         p = random_pendulum(rng, n)

@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 import pytest
+from helpers import slow_after
 
 import pendax.solvers as ps
 
@@ -43,7 +44,7 @@ def test_event_located_with_vector_state(name, finder):
 
 
 @pytest.mark.parametrize("finder", sorted(ROOT_FINDERS))
-@pytest.mark.parametrize("name", ["Rodas5P", "Rodas4"])
+@pytest.mark.parametrize("name", slow_after(1, ["Rodas5P", "Rodas4"]))
 def test_event_time_gradient(name, finder):
     """d t_event / d scale = 1/scale for t_event = ln(11 scale), reverse and forward mode."""
     solver, rf = SOLVERS[name](), ROOT_FINDERS[finder]()

@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import random_pendulum
+from helpers import random_pendulum, slow_after
 
 import pendax as px
 from pendax import _chain, _dynamics
@@ -101,7 +101,7 @@ def _compare(d_chain, d_dense):
     assert abs(float(d_chain.residual)) <= TOL * scale
 
 
-@pytest.mark.parametrize("n", (3, 30, 100))
+@pytest.mark.parametrize("n", slow_after(2, (3, 30, 100)))
 @pytest.mark.parametrize("guard", ("tikhonov", "exact"))
 def test_chain_controller_matches_dense(rng, n, guard):
     for _ in range(2):
@@ -118,7 +118,7 @@ def test_chain_controller_matches_dense(rng, n, guard):
             assert rel(plain(p, theta, thetadot), d["chain"].Q_c) > 1e-3
 
 
-@pytest.mark.parametrize("n", (3, 30, 100))
+@pytest.mark.parametrize("n", slow_after(2, (3, 30, 100)))
 @pytest.mark.parametrize("guard", ("tikhonov", "exact"))
 def test_chain_controller_jvps_match_dense(rng, n, guard):
     p, theta, thetadot, V = _setup(rng, n)

@@ -15,6 +15,7 @@ import numpy as np
 import optimistix as optx
 import pytest
 import scipy.linalg
+from helpers import slow_after
 
 import pendax.solvers as ps
 from pendax.solvers import ROS34PW2, AbstractWMethod, Rodas4, Rodas5P, WState, rosenbrock_stats
@@ -370,7 +371,7 @@ def test_the_robertson_example_of_the_solvers_page():
 # --- diffrax features with every solver ------------------------------------------------------
 
 
-@pytest.mark.parametrize("solver", SOLVERS, ids=IDS)
+@pytest.mark.parametrize("solver", slow_after(1, SOLVERS, IDS))
 def test_event_steps_and_progress_meter(solver, capsys):
     term = diffrax.ODETerm(lambda t, y, args: -y)
     ctrl = diffrax.PIDController(rtol=1e-9, atol=1e-12)
@@ -415,7 +416,7 @@ def _vdp(t, y, args):
     return jnp.stack([y[1], mu * (1 - y[0] ** 2) * y[1] - y[0] + k * jnp.sin(t)])
 
 
-@pytest.mark.parametrize("solver", TWO, ids=TWO_IDS)
+@pytest.mark.parametrize("solver", slow_after(1, TWO, TWO_IDS))
 def test_gradients_adjoints_and_t1(solver):
     def final(x, adjoint=None):  # x = (mu, k, y0[0], t1)
         adjoint = adjoint or diffrax.RecursiveCheckpointAdjoint()
@@ -467,9 +468,12 @@ _DTYPE_TOL = {jnp.float16: 1e-2, jnp.float32: 1e-5, jnp.float64: 1e-9}
 
 @pytest.mark.parametrize(
     "solver, dtype",
-    [(s, d) for s in TWO for d in (jnp.float16, jnp.float32, jnp.float64)]
-    + [(Rodas4(), jnp.float16)],
-    ids=[f"{n}-{d}" for n in TWO_IDS for d in ("f16", "f32", "f64")] + ["Rodas4-f16"],
+    slow_after(
+        3,
+        [(s, d) for s in TWO for d in (jnp.float16, jnp.float32, jnp.float64)]
+        + [(Rodas4(), jnp.float16)],
+        [f"{n}-{d}" for n in TWO_IDS for d in ("f16", "f32", "f64")] + ["Rodas4-f16"],
+    ),
 )
 def test_dtypes_strict_promotion(solver, dtype):
     def f(t, y, args):
@@ -500,7 +504,7 @@ def test_dtypes_strict_promotion(solver, dtype):
     np.testing.assert_allclose(np.asarray(sol.ys[-1], np.float64), exact, rtol=30 * tol)
 
 
-@pytest.mark.parametrize("solver", SOLVERS, ids=IDS)
+@pytest.mark.parametrize("solver", slow_after(1, SOLVERS, IDS))
 def test_complex_linear_ode(solver):
     lam = np.array([[-1.0 + 2.0j, 0.5], [-0.3j, -20.0 - 1.0j]])
     y0 = np.array([1.0 + 0.5j, -0.2j])
@@ -522,7 +526,7 @@ def test_complex_linear_ode(solver):
         np.testing.assert_allclose(np.asarray(sol.ys), exact, rtol=100 * tol, atol=100 * tol)
 
 
-@pytest.mark.parametrize("solver", SOLVERS, ids=IDS)
+@pytest.mark.parametrize("solver", slow_after(1, SOLVERS, IDS))
 def test_vector_field_gets_the_time_dtype(solver):
     # float32 times, float64 state (diffrax keeps both): stage times stay float32, as with
     # diffrax's own solvers; the state is not downcast.
