@@ -33,7 +33,7 @@ def _event_time(solver, root_finder, scale=1.0, t1=jnp.inf, adjoint=None):
 CASES = [(name, finder) for name in sorted(SOLVERS) for finder in sorted(ROOT_FINDERS)]
 
 
-@pytest.mark.parametrize("name, finder", CASES)
+@pytest.mark.parametrize("name, finder", slow_after(2, CASES))
 def test_event_located_with_vector_state(name, finder):
     # Rodas5P + Newton stalled here under jit (issue 21) until `RosenbrockInterpolation`
     # fenced its value: see `test_max_of_dense_output_has_a_finite_tangent_under_jit`.

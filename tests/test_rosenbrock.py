@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import counting_lu, counting_vector_field
+from helpers import counting_lu, counting_vector_field, slow_after
 from scipy.integrate import solve_ivp
 
 import pendax  # noqa: F401  (enables float64)
@@ -121,7 +121,7 @@ def _rober(t, y, args):
 _ROBER_ARGS = (0.04, 1e4, 3e7)
 
 
-@pytest.mark.parametrize("solver", [Rodas5P(), Rodas4()])
+@pytest.mark.parametrize("solver", slow_after(1, [Rodas5P(), Rodas4()]))
 def test_robertson_and_dense_output(solver):
     ts = np.concatenate([[0.0], np.logspace(-6, 5, 23)])
 
