@@ -326,7 +326,9 @@ class SweepResult(_SweepRun):
     `peak_abs_Qu`, `final_error`, `steps`, `bounds_time` (the first accepted step from which
     both Eq. (45) bounds hold at every step; 0 if throughout). `within_bounds` is False for a failed
     sample (its maxima cover only the steps it took). `series[name]` `(samples, len(times))`:
-    the `ENVELOPES` on the envelope grid `times`.
+    the `ENVELOPES` on the envelope grid `times`. The sweep's bounds and run come first, as for
+    `SweepStats` (`bound_e, bound_edot, beta, eps, wall_time_s, devices, processes, lanes,
+    first_round_s, first_round_samples`); `params`, `stats`, `series` and `times` are keywords.
     """
 
     params: dict
