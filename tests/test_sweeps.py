@@ -542,10 +542,10 @@ def test_the_sweeps_pages_harder_uncertainty_in_its_setting():
         assert st["success"].all(), beta
         met = st["beta_required"] <= beta
         assert st["within_bounds"][met].all(), beta  # Eq. (53) is sufficient
-        seen[beta] = (met.mean(), st["within_bounds"].mean(), st["max_abs_e"].max())
+        seen[beta] = (met.mean(), st["within_bounds"].mean())  # certified, within bounds
         assert st["max_abs_e"].max() * beta == pytest.approx(8.56e-4, rel=0.1), beta
         if beta == 1e5:
             assert st["beta_required"].max() == pytest.approx(1.77e4, rel=0.1)
-    assert seen[1e5][:2] == (1.0, 1.0)
+    assert seen[1e5] == (1.0, 1.0)
     assert 0.25 < seen[1e4][0] < 0.85 and seen[1e4][1] == 1.0, seen[1e4]
     assert seen[100.0][1] == 1.0 and 0 < seen[30.0][1] < 0.5 and seen[10.0][1] == 0.0, seen

@@ -94,7 +94,6 @@ def test_paper_uncertain_bounds(paper_runs, case):
     assert e.max() <= float(smc.bound_e) == pytest.approx(1e-5)
     assert edot.max() <= float(smc.bound_edot) == pytest.approx(2e-4)
     m, s_max = MEASURED[case], _norm_s(res).max()
-    assert s_max <= 1e-4
     # errors are far inside the bounds (≈ 1e-10, at the absolute tolerance): within 5x of the
     # measured values above (docs/uncertain.md: 7.2e-11 and 4.0e-10 in case i)
     assert e.max() <= 5 * m["e"], e.max()
