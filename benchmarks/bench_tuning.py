@@ -52,6 +52,53 @@ def _first_compile(mode: str, t1: float) -> dict:
     return json.loads(out.strip().splitlines()[-1])
 
 
+_ROBUST = """
+import json, os, sys, time
+import jax
+if sys.argv[1] == "vmap":  # the route before: the actual pendulums' tracking solves vmapped
+    jax.lax.map = lambda f, xs, **kw: jax.vmap(f)(xs)
+import pendax as px
+samples, t1, mode = int(sys.argv[2]), float(sys.argv[3]), sys.argv[4]
+prob = px.make_problem("i", t1=t1, uncertain=True, samples=samples, seed=1, mode=mode)
+gm = px.GainMap()
+z = gm.to_z({"a1": 1.0, "a2": 1.0, "a12": 0.5, "k": 10.0, "eps": 1e-4, "beta": 1e5})
+vg = px.value_and_grad(prob, {"track": 1.0, "effort": 1.0}, gm)
+t0 = time.perf_counter()
+jax.block_until_ready(vg(z))
+t_first = time.perf_counter() - t0
+runs = []
+for _ in range(3):
+    t0 = time.perf_counter()
+    (v, aux), g = jax.block_until_ready(vg(z))
+    runs.append(time.perf_counter() - t0)
+print(json.dumps({"first_s": t_first, "run_s": sorted(runs)[1], "value": float(v),
+                  "grad_a12": float(g["a12"]), "steps": float(aux["steps"])}))
+"""
+
+
+def _robust_route(route: str, samples: int, t1: float, mode: str) -> dict:
+    """First and (median of 3) later value_and_grad of a robust problem in a fresh process,
+    the actual pendulums' tracking solves in pendax's `lax.map` or vmapped (the route before)."""
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    out = subprocess.run([sys.executable, "-c", _ROBUST, route, str(samples), str(t1), mode],
+                         env=env, check=True, capture_output=True, text=True).stdout  # fmt: skip
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def _robust_rows(quick: bool) -> list[dict]:
+    """Robust tuning (`samples=S`): pendax's `lax.map` over the actual pendulums against the
+    vmap it replaced, each route in its own fresh process, one after the other."""
+    samples, t1 = (2, 0.5) if quick else (2, 3.0)
+    recs = []
+    for mode in ("reverse", "forward"):
+        m, v = (_robust_route(route, samples, t1, mode) for route in ("map", "vmap"))
+        rel = abs(m["value"] - v["value"]) / abs(v["value"])
+        recs.append(record(NAME, f"robust problem (S = {samples}, track + effort, T = {t1} s), {mode} mode: value_and_grad, lax.map over the actual pendulums", m["run_s"], "s",
+                           baseline="vmap over them (before)", baseline_value=v["run_s"], ratio=v["run_s"] / m["run_s"], quick=quick,
+                           details=f"a fresh process each, median of 3 calls; first call (compile included) {m['first_s']:.1f} s vs {v['first_s']:.1f} s; values {rel:.1e} apart, mean steps {m['steps']:.1f} vs {v['steps']:.1f}"))  # fmt: skip
+    return recs
+
+
 def run(quick: bool) -> list[dict]:
     import pendax as px
 
@@ -95,4 +142,4 @@ def run(quick: bool) -> list[dict]:
         per_it = (time.perf_counter() - t0) / max(len(res.history), 1)
         recs.append(record(NAME, f"wall time per Adam iteration, {label}", per_it, "s", quick=quick,
                            details=f"{len(res.history)} iterations incl. first-call compilation"))  # fmt: skip
-    return recs
+    return recs + _robust_rows(quick)

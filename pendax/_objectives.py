@@ -411,7 +411,7 @@ def trajectory(gains: Mapping[str, Array], problem: TuningProblem) -> Trajectory
     """The (differentiable) run for `gains` (dict over `GAIN_NAMES`). An uncertain problem
     solves the nominal loop once (dense output) and the tracking error of each actual pendulum
     against it (`TrackingErrorLoop`); for a batched `problem.p_actual` every leaf has a leading
-    batch axis (vmap over the actual systems; the nominal leaves repeated)."""
+    batch axis (the actual systems one after another, `lax.map`; the nominal leaves repeated)."""
     ctrl, smc = problem_controllers(gains, problem)
     traj, nominal = _nominal_run(gains, problem, ctrl)
     if not problem.uncertain:
@@ -421,7 +421,9 @@ def trajectory(gains: Mapping[str, Array], problem: TuningProblem) -> Trajectory
         return _tracking_run(nominal, problem, ctrl, smc, pa)
 
     if problem.batched:
-        obs, I, steps, ok = jax.vmap(track)(problem.p_actual)
+        # the single problem's tracking solve in a loop: vmapping the differentiated, checkpointed
+        # solve compiled 1.4x longer and its value_and_grad ran 6x slower (benchmarks/README.md)
+        obs, I, steps, ok = jax.lax.map(track, problem.p_actual)
         traj = jax.tree.map(lambda x: jnp.broadcast_to(x, (ok.shape[0], *jnp.shape(x))), traj)
     else:
         obs, I, steps, ok = track(problem.p_actual)
