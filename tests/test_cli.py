@@ -227,7 +227,12 @@ def test_the_compilation_cache_serves_a_second_run_and_changes_nothing(tmp_path)
     assert written and any(f.startswith("programs/") for f in written)
     assert first_programs["exported"] == 1 and first_programs["loaded"] == 0
     second, second_arrays, second_programs = run("second")
-    assert files() == written
+    added = sorted(set(files()) - set(written))
+    # a small program that compiled just under MIN_COMPILE_TIME_S (0.2 s) in the first run can
+    # pass it in the second on a loaded machine (jit_decay_error did, in a full first run of the
+    # suite): only such XLA entries may be added, never the solve's or an exported program
+    assert set(written) <= set(files()), "the second run removed cache entries"
+    assert not any(f.startswith(("programs/", "jit__solve", "jit_call")) for f in added), added
     assert second_programs == {"loaded": 1, "exported": 0, "uncached": 0}  # traced by no one
     assert first == off and second == off
     for k, v in off_arrays.items():  # bit for bit
