@@ -421,8 +421,8 @@ def trajectory(gains: Mapping[str, Array], problem: TuningProblem) -> Trajectory
         return _tracking_run(nominal, problem, ctrl, smc, pa)
 
     if problem.batched:
-        # the single problem's tracking solve in a loop: vmapping the differentiated, checkpointed
-        # solve compiled 1.4x longer and its value_and_grad ran 6x slower (benchmarks/README.md)
+        # the single problem's tracking solve in a loop: vmapped, the differentiated, checkpointed
+        # solve's first value_and_grad took 1.6x as long and each later one 5.7x (bench_tuning)
         obs, I, steps, ok = jax.lax.map(track, problem.p_actual)
         traj = jax.tree.map(lambda x: jnp.broadcast_to(x, (ok.shape[0], *jnp.shape(x))), traj)
     else:
