@@ -43,17 +43,23 @@ print(json.dumps({"lower_s": t1 - t0, "compile_s": t2 - t1}))
 """
 
 
-def _first_compile(mode: str, t1: float) -> dict:
-    """Trace + lower and XLA compile of the tuning objective's value-and-gradient in a fresh
-    process without any compilation cache."""
+def _fresh_process(script: str, *args) -> dict:
+    """The JSON line `script` prints last, run in a fresh process without any compilation
+    cache."""
     env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
-    out = subprocess.run([sys.executable, "-c", _FIRST_COMPILE, mode, str(t1)], env=env,
-                         check=True, capture_output=True, text=True).stdout  # fmt: skip
+    out = subprocess.run([sys.executable, "-c", script, *map(str, args)], env=env, check=True,
+                         capture_output=True, text=True).stdout  # fmt: skip
     return json.loads(out.strip().splitlines()[-1])
 
 
+def _first_compile(mode: str, t1: float) -> dict:
+    """Trace + lower and XLA compile of the tuning objective's value-and-gradient in a fresh
+    process without any compilation cache."""
+    return _fresh_process(_FIRST_COMPILE, mode, t1)
+
+
 _ROBUST = """
-import json, os, sys, time
+import json, sys, time
 import jax
 if sys.argv[1] == "vmap":  # the route before: the actual pendulums' tracking solves vmapped
     jax.lax.map = lambda f, xs, **kw: jax.vmap(f)(xs)
@@ -69,26 +75,23 @@ t_first = time.perf_counter() - t0
 runs = []
 for _ in range(3):
     t0 = time.perf_counter()
-    (v, aux), g = jax.block_until_ready(vg(z))
+    (v, aux), _ = jax.block_until_ready(vg(z))
     runs.append(time.perf_counter() - t0)
 print(json.dumps({"first_s": t_first, "run_s": sorted(runs)[1], "value": float(v),
-                  "grad_a12": float(g["a12"]), "steps": float(aux["steps"])}))
+                  "steps": float(aux["steps"])}))
 """
 
 
 def _robust_route(route: str, samples: int, t1: float, mode: str) -> dict:
     """First and (median of 3) later value_and_grad of a robust problem in a fresh process,
     the actual pendulums' tracking solves in pendax's `lax.map` or vmapped (the route before)."""
-    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
-    out = subprocess.run([sys.executable, "-c", _ROBUST, route, str(samples), str(t1), mode],
-                         env=env, check=True, capture_output=True, text=True).stdout  # fmt: skip
-    return json.loads(out.strip().splitlines()[-1])
+    return _fresh_process(_ROBUST, route, samples, t1, mode)
 
 
 def _robust_rows(quick: bool) -> list[dict]:
     """Robust tuning (`samples=S`): pendax's `lax.map` over the actual pendulums against the
     vmap it replaced, each route in its own fresh process, one after the other."""
-    samples, t1 = (2, 0.5) if quick else (2, 3.0)
+    samples, t1 = 2, 0.5 if quick else 3.0
     recs = []
     for mode in ("reverse", "forward"):
         m, v = (_robust_route(route, samples, t1, mode) for route in ("map", "vmap"))
