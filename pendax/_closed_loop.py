@@ -39,6 +39,7 @@ from ._dynamics import energy, forward_dynamics
 from ._pendulum import Pendulum
 from ._robust import beta_required
 from ._solver import AbstractRosenbrock, Rodas5P, rosenbrock_stats
+from ._solver.replay import replay_steps, stop_gradients
 
 __all__ = [
     "NominalLoop",
@@ -247,6 +248,7 @@ def solve_loop(
     max_steps: int = 200_000,
     adjoint: diffrax.AbstractAdjoint | None = None,
     progress: bool = False,
+    replay: bool = False,
 ) -> diffrax.Solution:
     r"""Solve a closed loop over $[0, t_1]$: the one `diffrax.diffeqsolve` of pendax.
 
@@ -267,24 +269,36 @@ def solve_loop(
     - `adjoint`: default `diffrax.RecursiveCheckpointAdjoint()`; `diffrax.ForwardMode()` for
       forward-mode gradients.
     - `progress`: diffrax's `TqdmProgressMeter` on the step loop.
+    - `replay`: for reverse-mode gradients, solve twice: adaptively without tangents, then
+      through the accepted steps of that solve (`ReplaySteps`), differentiated. The values are
+      those of the adaptive solve to round-off and the gradient is the derivative through its
+      frozen steps, as in forward mode; the returned `result` and `stats` are the adaptive
+      solve's.
 
     **Returns:** the `diffrax.Solution`.
     """
-    return diffrax.diffeqsolve(
-        diffrax.ODETerm(loop),
-        Rodas5P() if solver is None else solver,
-        0.0,
-        t1,
-        dt0,
-        y0,
-        saveat=saveat,
-        stepsize_controller=stepsize_controller
-        or diffrax.PIDController(rtol=rtol, atol=atol, dtmax=dtmax),
-        adjoint=adjoint or diffrax.RecursiveCheckpointAdjoint(),
-        max_steps=max_steps,
-        throw=False,
-        progress_meter=diffrax.TqdmProgressMeter() if progress else diffrax.NoProgressMeter(),
-    )
+    solver = Rodas5P() if solver is None else solver
+    controller = stepsize_controller or diffrax.PIDController(rtol=rtol, atol=atol, dtmax=dtmax)
+    meter = diffrax.TqdmProgressMeter() if progress else diffrax.NoProgressMeter()
+
+    def solve(f, y0, dt0, saveat, controller, adjoint):
+        return diffrax.diffeqsolve(
+            diffrax.ODETerm(f), solver, 0.0, t1, dt0, y0, saveat=saveat,
+            stepsize_controller=controller, adjoint=adjoint, max_steps=max_steps, throw=False,
+            progress_meter=meter,
+        )  # fmt: skip
+
+    adjoint = adjoint or diffrax.RecursiveCheckpointAdjoint()
+    if not replay:
+        return solve(loop, y0, dt0, saveat, controller, adjoint)
+    steps = diffrax.SaveAt(subs=diffrax.SubSaveAt(steps=True, fn=_no_value))
+    first = solve(stop_gradients(loop), stop_gradients(y0), dt0, steps, controller, adjoint)
+    sol = solve(loop, y0, None, saveat, replay_steps(first, t1), adjoint)
+    return eqx.tree_at(lambda s: (s.result, s.stats), sol, (first.result, first.stats))
+
+
+def _no_value(t, y, args):
+    return jnp.zeros((), jnp.result_type(t))
 
 
 def solver_stats(solver: diffrax.AbstractSolver, sol: diffrax.Solution) -> dict[str, Array]:

@@ -46,6 +46,7 @@ checkpointing at all.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Mapping, Sequence
 
 import diffrax
@@ -389,9 +390,10 @@ def _nominal_run(gains, problem: TuningProblem, ctrl) -> tuple[Trajectory, diffr
     return traj, sol
 
 
-def _tracking_run(nominal: diffrax.Solution, problem: TuningProblem, ctrl, smc, p_actual):
+def _tracking_run(nominal, problem: TuningProblem, ctrl, smc, p_actual, replay: bool):
     """The tracking error of one actual pendulum against the nominal run (Eqs. 46-47, the
-    sweeps' form): `e`, `edot`, `Q_u` on the grid, the `track` and `Qu` integrals, steps, ok."""
+    sweeps' form): `e`, `edot`, `Q_u` on the grid, the `track` and `Qu` integrals, steps, ok;
+    with `replay`, reverse mode goes through the accepted steps (`solve_loop`)."""
     loop = TrackingErrorLoop(nominal, problem.p, p_actual, ctrl, smc, integrals=True)
     z = jnp.zeros(problem.p.n)
     saveat = diffrax.SaveAt(
@@ -400,25 +402,31 @@ def _tracking_run(nominal: diffrax.Solution, problem: TuningProblem, ctrl, smc, 
     sol = solve_loop(
         loop, ((z, z), jnp.zeros(2)), problem.t1, saveat=saveat, rtol=problem.error_rtol,
         atol=problem.error_atol, dt0=ERROR_DT0, max_steps=problem.max_steps,
-        adjoint=_adjoint(problem),
+        adjoint=_adjoint(problem), replay=replay,
     )  # fmt: skip
     I = sol.ys[1][1][-1]
     ok = sol.result == diffrax.RESULTS.successful
     return sol.ys[0], {"track": I[0], "Qu": I[1]}, sol.stats["num_steps"], ok
 
 
-def trajectory(gains: Mapping[str, Array], problem: TuningProblem) -> Trajectory:
+def trajectory(
+    gains: Mapping[str, Array], problem: TuningProblem, *, replay: bool | None = None
+) -> Trajectory:
     """The (differentiable) run for `gains` (dict over `GAIN_NAMES`). An uncertain problem
     solves the nominal loop once (dense output) and the tracking error of each actual pendulum
     against it (`TrackingErrorLoop`); for a batched `problem.p_actual` every leaf has a leading
-    batch axis (the actual systems one after another, `lax.map`; the nominal leaves repeated)."""
+    batch axis (the actual systems one after another, `lax.map`; the nominal leaves repeated).
+    `replay` (default: in reverse mode): the stiff error solve runs once more through its
+    accepted steps, so that reverse mode is its derivative through them (`solve_loop`); False
+    saves that solve where nothing is differentiated."""
+    replay = problem.mode == "reverse" if replay is None else replay
     ctrl, smc = problem_controllers(gains, problem)
     traj, nominal = _nominal_run(gains, problem, ctrl)
     if not problem.uncertain:
         return traj
 
     def track(pa):
-        return _tracking_run(nominal, problem, ctrl, smc, pa)
+        return _tracking_run(nominal, problem, ctrl, smc, pa, replay)
 
     if problem.batched:
         # the single problem's tracking solve in a loop: vmapped, the differentiated, checkpointed
@@ -478,9 +486,9 @@ def _term_names(problem):
     return OBJECTIVE_TERMS if problem.uncertain else OBJECTIVE_TERMS[:5]
 
 
-def _objective(z, problem, gain_map, weights, scales, extra):
+def _objective(z, problem, gain_map, weights, scales, extra, replay=None):
     """J(z) for `weights`/`scales` given as dicts over every term of the problem (arrays, so
-    one compilation serves every weighting)."""
+    one compilation serves every weighting); `replay` as in `trajectory`."""
 
     def one(traj):
         terms = objective_terms(traj, problem)
@@ -490,7 +498,7 @@ def _objective(z, problem, gain_map, weights, scales, extra):
         return val, terms
 
     gains = gain_map.to_gains(z)
-    traj = trajectory(gains, problem)
+    traj = trajectory(gains, problem, replay=replay)
     if problem.batched:
         vals, terms = jax.vmap(one)(traj)
         val = jnp.mean(vals)
@@ -511,7 +519,7 @@ def _objective(z, problem, gain_map, weights, scales, extra):
     return val, aux
 
 
-_value_jit = eqx.filter_jit(_objective)
+_value_jit = eqx.filter_jit(functools.partial(_objective, replay=False))  # not differentiated
 _vg_reverse_jit = eqx.filter_jit(jax.value_and_grad(_objective, has_aux=True))
 
 

@@ -321,14 +321,23 @@ def uncertain_case_i():
 
 
 def _uncertain_grads(uncertain_case_i, gains, term, names):
-    from pendax._objectives import make_objective, value_and_grad
+    from pendax._objectives import value_and_grad
 
     prob, gm = uncertain_case_i
     z = {k: jnp.asarray(v) for k, v in gm.to_z(gains).items()}
     (val, aux), g = value_and_grad(prob, {term: 1.0}, gm)(z)
     assert bool(aux["ok"])
-    J = make_objective(prob, {term: 1.0}, gm)
+    J = _reference_objective(prob, term, gm)
     return float(val), {nm: (float(g[nm]), _fd(J, z, nm, 1e-4)) for nm in names}
+
+
+def _reference_objective(prob, term, gm):
+    """`term` with the error solve at rtol 1e-11 (a traced leaf: the same program), so that the
+    differences' noise, ~error_rtol |J| / 2h (2e-25 for track at 1e-9), lies far below 1e-4."""
+    from pendax._objectives import make_objective
+
+    tight = eqx.tree_at(lambda p: p.error_rtol, prob, jnp.asarray(1e-11))
+    return make_objective(tight, {term: 1.0}, gm)
 
 
 def test_uncertain_nominal_terms_have_the_nominal_gradients(uncertain_case_i):
@@ -351,23 +360,58 @@ def test_uncertain_terms_match_central_differences_with_a_moderate_add_on(uncert
             assert ad == pytest.approx(fd, rel=1e-4), (term, nm, ad, fd)
 
 
-def test_uncertain_terms_with_the_papers_add_on_are_within_the_stated_limit(uncertain_case_i):
-    """The paper's add-on (eps = 1e-4, beta = 1e5: beta/eps = 1e9, far stiffer than any step):
-    the gradient of `track` through the frozen steps of the stiff error solve keeps its sign
-    and is within 25 % (a12) and 10 % (k) of central differences w.r.t. the tuner's
-    coordinates. How far off depends on the round-off of those frozen steps, so on the code
-    XLA emits for the CPU and on how pendax's program is written: a12 / k measured 2.9 % / 3.0 %
-    on one machine, 6.5 % / 1.1 % on an AMD EPYC (AVX2), 13.5 % / 4.9 % on another AMD EPYC
-    session, 14.8 % / 3.4 % there with the Rosenbrock stages in a scan (docs/tuning.md, 'The
-    uncertain problem, and where its gradients stop being right'). a1's coordinate also moves
-    a12 (a12 = rho sqrt(a1 a2)), and there the two partials cancel to 6 % of their size, so
-    its sign is not determined (right on one machine, wrong on the others): it is held to
-    20 % of the size of a12's partial (measured 7-13 %)."""
-    _, res = _uncertain_grads(uncertain_case_i, PAPER_GAINS, "track", ("a1", "a12", "k"))
-    for nm, bound in (("a12", 0.25), ("k", 0.1)):
-        ad, fd = res[nm]
-        assert np.sign(ad) == np.sign(fd), (nm, ad, fd)
-        assert abs(ad - fd) <= bound * abs(fd), (nm, ad, fd)
-    (ad, fd), scale = res["a1"], abs(res["a12"][1])
-    assert abs(fd) < 0.1 * scale  # the cancellation itself (measured 6 %)
-    assert abs(ad - fd) <= 0.2 * scale, (ad, fd, scale)
+def _assert_matches(term, val, res, gains):
+    """AD against central differences: 1e-4 relative, or 1e-5 of the gradient's largest
+    component (a1's coordinate, where two partials cancel to 6 % of their size, and Qu's
+    ∂/∂k, ~1e-9 against ∂/∂a12 = 0.85, where the differences are round-off), or 1e-6 of the
+    value (the objective's own noise over a step of 1e-4)."""
+    scale = max(abs(ad) for ad, _ in res.values())
+    for nm, (ad, fd) in res.items():
+        tol = max(1e-5 * scale, 1e-6 * abs(val))
+        assert ad == pytest.approx(fd, rel=1e-4, abs=tol), (term, nm, ad, fd, gains)
+
+
+@pytest.mark.parametrize("case,t1", [("i", 3.0), ("i", 25.0), ("ii", 25.0), ("iii", 25.0)])
+def test_uncertain_terms_with_the_papers_add_on_match_central_differences(
+    uncertain_case_i, case, t1
+):
+    """The paper's add-on (eps = 1e-4, beta = 1e5: the error dynamics stiff at beta/eps = 1e9
+    /s, far beyond any step), n = 10, through t* (case i) and over the paper's 25 s (cases
+    i-iii): reverse mode of `track` and `Qu` w.r.t. a1, a2, a12 and k against central
+    differences, at the paper's gains and (3 s) at random feasible ones. The reverse pass runs
+    through the accepted steps of the adaptive error solve (`solve_loop(replay=True)`); through
+    the adaptive solve itself it was 3-15 % off, by an amount that moved with round-off (k 1.2 %
+    and a12 4.7 % here at 3 s). Measured: track <= 7.5e-5 (a2's at 3 s; the others <= 2.7e-5),
+    Qu <= 3.1e-5; Qu's d/dk is ~1e-9 against d/da12 = 0.85, so there the differences are
+    round-off (9e-7 of the largest partial)."""
+    from pendax._objectives import make_problem
+
+    prob, gm = uncertain_case_i
+    prob = prob if t1 == 3.0 else make_problem(case, 10, t1, uncertain=True)
+    draws = [PAPER_GAINS]
+    if t1 == 3.0:
+        rng = np.random.default_rng(11)
+        a1, a2 = rng.uniform(0.6, 1.6, 2)
+        a12, k = 0.6 * np.sqrt(a1 * a2), rng.uniform(5.0, 20.0)
+        draws.append({**PAPER_GAINS, "a1": a1, "a2": a2, "a12": a12, "k": k})
+    for gains in draws:
+        for term in ("track", "Qu"):
+            val, res = _uncertain_grads((prob, gm), gains, term, ("a1", "a2", "a12", "k"))
+            _assert_matches(term, val, res, gains)
+
+
+def test_uncertain_forward_mode_matches_central_differences():
+    """Forward mode (no recomputed steps, so no replay) of `track` and `Qu` w.r.t. a12 and k,
+    the paper's add-on, case (i), n = 10, T = 3 s, against the same central differences
+    (measured: track 7.2e-6, Qu 3.0e-6, the same as reverse mode; Qu's d/dk round-off)."""
+    from pendax._gains import GainMap
+    from pendax._objectives import make_problem, value_and_grad
+
+    prob, gm = make_problem("i", 10, 3.0, uncertain=True, mode="forward"), GainMap()
+    z = {k: jnp.asarray(v) for k, v in gm.to_z(PAPER_GAINS).items()}
+    for term in ("track", "Qu"):
+        (val, aux), g = value_and_grad(prob, {term: 1.0}, gm, names=("a12", "k"))(z)
+        assert bool(aux["ok"])
+        J = _reference_objective(prob, term, gm)
+        res = {nm: (float(g[nm]), _fd(J, z, nm, 1e-4)) for nm in ("a12", "k")}
+        _assert_matches(term, float(val), res, PAPER_GAINS)

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import ClassVar
 
 import diffrax
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -444,6 +445,51 @@ def test_gradients_adjoints_and_t1(solver):
     y1 = ys[0]
     np.testing.assert_allclose(g_rev[3], jnp.array([2 * y1[0], 0.5]) @ _vdp(x[3], y1, x[:2]),
                                rtol=1e-7)  # fmt: skip
+
+
+class _StiffTracking(eqx.Module):
+    """A stiff error-like system, e'' = -1e9 (e' + k e) + d(t), with ∫|e|² beside it."""
+
+    k: jax.Array
+
+    def __call__(self, t, y, args):
+        (e, ed), _ = y
+        edd = -1e9 * (ed + self.k * e) + jnp.sin(3 * t) + 0.3 * jnp.sin(11 * t) ** 2
+        return (ed, edd), jnp.stack([e @ e])
+
+
+def test_replayed_steps_keep_the_solution_and_give_the_forward_mode_gradient():
+    """`solve_loop(replay=True)`: the adaptive solve without tangents, then its accepted steps
+    replayed (`ReplaySteps`): the same value (measured to 0 ulp here), the adaptive solve's
+    result and stats, and a reverse-mode gradient equal to forward mode's through the same
+    adaptive steps (measured 2e-16) and to central differences (3e-10); a solve that runs out
+    of steps still says so."""
+    from pendax._closed_loop import solve_loop
+
+    y0 = ((jnp.zeros(3), jnp.zeros(3)), jnp.zeros(1))
+    kk = jnp.array([1.0, 1.5, 2.0])
+
+    def J(k, replay=False, adjoint=None, max_steps=20_000):
+        sol = solve_loop(
+            _StiffTracking(k * kk), y0, 3.0, saveat=diffrax.SaveAt(t1=True), rtol=1e-9,
+            atol=1e-20, dt0=1e-6, max_steps=max_steps, replay=replay, adjoint=adjoint,
+        )  # fmt: skip
+        return sol.ys[1][-1][0], sol
+
+    k0 = jnp.asarray(10.0)
+    val, sol = jax.jit(J)(k0)
+    val_r, sol_r = jax.jit(lambda k: J(k, replay=True))(k0)
+    assert float(val_r) == pytest.approx(float(val), rel=1e-12)
+    assert sol_r.result == diffrax.RESULTS.successful
+    assert int(sol_r.stats["num_steps"]) == int(sol.stats["num_steps"])
+    assert int(sol_r.stats["num_rejected_steps"]) == int(sol.stats["num_rejected_steps"]) > 0
+    g_rep = jax.jit(jax.grad(lambda k: J(k, replay=True)[0]))(k0)
+    g_fwd = jax.jit(jax.jacfwd(lambda k: J(k, adjoint=diffrax.ForwardMode())[0]))(k0)
+    fd = (jax.jit(J)(k0 + 1e-4)[0] - jax.jit(J)(k0 - 1e-4)[0]) / 2e-4
+    assert float(g_rep) == pytest.approx(float(g_fwd), rel=1e-12)
+    assert float(g_rep) == pytest.approx(float(fd), rel=3e-9)
+    short = jax.jit(lambda k: J(k, replay=True, max_steps=50)[1])(k0)
+    assert short.result == diffrax.RESULTS.max_steps_reached
 
 
 @pytest.mark.parametrize("solver", [Rodas4(), ROS34PW2()], ids=["Rodas4", "ROS34PW2"])
