@@ -273,7 +273,9 @@ def solve_loop(
       through the accepted steps of that solve (`ReplaySteps`), differentiated. The values are
       those of the adaptive solve to round-off and the gradient is the derivative through its
       frozen steps, as in forward mode; the returned `result` and `stats` are the adaptive
-      solve's.
+      solve's. The first solve cuts the tangents of `loop`'s array leaves and `y0`; a loop
+      that closes over traced values instead (not an `eqx.Module`) gets the same gradient,
+      but through a first solve that is differentiated too.
 
     **Returns:** the `diffrax.Solution`.
     """

@@ -327,17 +327,30 @@ def _uncertain_grads(uncertain_case_i, gains, term, names):
     z = {k: jnp.asarray(v) for k, v in gm.to_z(gains).items()}
     (val, aux), g = value_and_grad(prob, {term: 1.0}, gm)(z)
     assert bool(aux["ok"])
-    J = _reference_objective(prob, term, gm)
-    return float(val), {nm: (float(g[nm]), _fd(J, z, nm, 1e-4)) for nm in names}
+    return float(val), {nm: (float(g[nm]), _reference_fd(prob, gm, z, term, nm)) for nm in names}
 
 
-def _reference_objective(prob, term, gm):
-    """`term` with the error solve at rtol 1e-11 (a traced leaf: the same program), so that the
-    differences' noise, ~error_rtol |J| / 2h (2e-25 for track at 1e-9), lies far below 1e-4."""
+_FD_TERMS = {}  # the last problem and point's raw terms at z ± h e_name, shared by its terms
+
+
+def _reference_fd(prob, gm, z, term, name, h=1e-4):
+    """Central differences of `term` w.r.t. `name`, the error solve at rtol 1e-11 (a traced
+    leaf: the same program), so that their noise, ~error_rtol |J| / 2h (2e-25 for track at
+    1e-9), lies far below 1e-4; one pair of solves serves every term (`aux["terms"]`)."""
     from pendax._objectives import make_objective
 
-    tight = eqx.tree_at(lambda p: p.error_rtol, prob, jnp.asarray(1e-11))
-    return make_objective(tight, {term: 1.0}, gm)
+    key = (id(prob), tuple(float(v) for v in z.values()))
+    if _FD_TERMS.get("key") != key:
+        _FD_TERMS.clear()
+        _FD_TERMS["key"] = key
+        tight = eqx.tree_at(lambda p: p.error_rtol, prob, jnp.asarray(1e-11))
+        _FD_TERMS["J"] = make_objective(tight, {"effort": 1.0}, gm)
+    if name not in _FD_TERMS:
+        zp, zm = dict(z), dict(z)
+        zp[name], zm[name] = z[name] + h, z[name] - h
+        _FD_TERMS[name] = (_FD_TERMS["J"](zp)[1]["terms"], _FD_TERMS["J"](zm)[1]["terms"])
+    tp, tm = _FD_TERMS[name]
+    return (float(tp[term]) - float(tm[term])) / (2 * h)
 
 
 def test_uncertain_nominal_terms_have_the_nominal_gradients(uncertain_case_i):
@@ -412,6 +425,5 @@ def test_uncertain_forward_mode_matches_central_differences():
     for term in ("track", "Qu"):
         (val, aux), g = value_and_grad(prob, {term: 1.0}, gm, names=("a12", "k"))(z)
         assert bool(aux["ok"])
-        J = _reference_objective(prob, term, gm)
-        res = {nm: (float(g[nm]), _fd(J, z, nm, 1e-4)) for nm in ("a12", "k")}
+        res = {nm: (float(g[nm]), _reference_fd(prob, gm, z, term, nm)) for nm in ("a12", "k")}
         _assert_matches(term, float(val), res, PAPER_GAINS)

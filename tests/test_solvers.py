@@ -458,6 +458,7 @@ class _StiffTracking(eqx.Module):
         return (ed, edd), jnp.stack([e @ e])
 
 
+@pytest.mark.slow  # 20 s of compiles, for the full suite (test-fast is over its budget)
 def test_replayed_steps_keep_the_solution_and_give_the_forward_mode_gradient():
     """`solve_loop(replay=True)`: the adaptive solve without tangents, then its accepted steps
     replayed (`ReplaySteps`): the same value (measured to 0 ulp here), the adaptive solve's

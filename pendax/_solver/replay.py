@@ -22,8 +22,8 @@ class ReplaySteps(diffrax.AbstractStepSizeController):
     rejected (or the reverse); on a stiff problem, whose steps are far from the identity, that
     is an O(1) error. Replaying the accepted steps leaves nothing to decide: the gradient is
     the derivative through the frozen steps, as in forward mode. Measured on pendax's stiff
-    tracking-error solve (docs/tuning.md): 1-5 % off central differences through the adaptive
-    solve, moving with round-off; 1e-5 through the replay, as forward mode.
+    tracking-error solve (docs/tuning.md): 0.1-15 % off central differences through the
+    adaptive solve, moving with round-off; 1e-5 through the replay, as forward mode.
     """
 
     ts: Float[Array, " steps"]
