@@ -390,7 +390,9 @@ def _nominal_run(gains, problem: TuningProblem, ctrl) -> tuple[Trajectory, diffr
     return traj, sol
 
 
-def _tracking_run(nominal, problem: TuningProblem, ctrl, smc, p_actual, replay: bool):
+def _tracking_run(
+    nominal: diffrax.Solution, problem: TuningProblem, ctrl, smc, p_actual, replay: bool
+):
     """The tracking error of one actual pendulum against the nominal run (Eqs. 46-47, the
     sweeps' form): `e`, `edot`, `Q_u` on the grid, the `track` and `Qu` integrals, steps, ok;
     with `replay`, reverse mode goes through the accepted steps (`solve_loop`)."""

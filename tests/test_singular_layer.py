@@ -320,44 +320,45 @@ def uncertain_case_i():
     return make_problem("i", 10, 3.0, uncertain=True), GainMap()
 
 
-def _uncertain_grads(uncertain_case_i, gains, term, names):
+def _uncertain_grads(uncertain_case_i, gains, terms, names):
+    """{term: (value, {name: (reverse-mode AD, central difference)})} at `gains`."""
     from pendax._objectives import value_and_grad
 
     prob, gm = uncertain_case_i
     z = {k: jnp.asarray(v) for k, v in gm.to_z(gains).items()}
-    (val, aux), g = value_and_grad(prob, {term: 1.0}, gm)(z)
-    assert bool(aux["ok"])
-    return float(val), {nm: (float(g[nm]), _reference_fd(prob, gm, z, term, nm)) for nm in names}
+    fd = _reference_fd(prob, gm, z, names)
+    out = {}
+    for term in terms:
+        (val, aux), g = value_and_grad(prob, {term: 1.0}, gm)(z)
+        assert bool(aux["ok"])
+        out[term] = float(val), {nm: (float(g[nm]), fd(term, nm)) for nm in names}
+    return out
 
 
-_FD_TERMS = {}  # the last problem and point's raw terms at z ± h e_name, shared by its terms
-
-
-def _reference_fd(prob, gm, z, term, name, h=1e-4):
-    """Central differences of `term` w.r.t. `name`, the error solve at rtol 1e-11 (a traced
-    leaf: the same program), so that their noise, ~error_rtol |J| / 2h (2e-25 for track at
-    1e-9), lies far below 1e-4; one pair of solves serves every term (`aux["terms"]`)."""
+def _reference_fd(prob, gm, z, names, h=1e-4):
+    """`fd(term, name)`: central differences w.r.t. each of `names`, from one pair of solves
+    per name for every term (`aux["terms"]`), the error solve at rtol 1e-11 (a traced leaf:
+    the same program) so that their noise, ~error_rtol |J| / 2h (2e-25 for track at 1e-9),
+    lies far below 1e-4."""
     from pendax._objectives import make_objective
 
-    key = (id(prob), tuple(float(v) for v in z.values()))
-    if _FD_TERMS.get("key") != key:
-        _FD_TERMS.clear()
-        _FD_TERMS["key"] = key
-        tight = eqx.tree_at(lambda p: p.error_rtol, prob, jnp.asarray(1e-11))
-        _FD_TERMS["J"] = make_objective(tight, {"effort": 1.0}, gm)
-    if name not in _FD_TERMS:
+    tight = eqx.tree_at(lambda p: p.error_rtol, prob, jnp.asarray(1e-11))
+    J = make_objective(tight, {"effort": 1.0}, gm)
+    terms = {}
+    for nm in names:
         zp, zm = dict(z), dict(z)
-        zp[name], zm[name] = z[name] + h, z[name] - h
-        _FD_TERMS[name] = (_FD_TERMS["J"](zp)[1]["terms"], _FD_TERMS["J"](zm)[1]["terms"])
-    tp, tm = _FD_TERMS[name]
-    return (float(tp[term]) - float(tm[term])) / (2 * h)
+        zp[nm], zm[nm] = z[nm] + h, z[nm] - h
+        terms[nm] = J(zp)[1]["terms"], J(zm)[1]["terms"]
+    return lambda term, nm: (float(terms[nm][0][term]) - float(terms[nm][1][term])) / (2 * h)
 
 
 def test_uncertain_nominal_terms_have_the_nominal_gradients(uncertain_case_i):
     """The nominal terms of an uncertain problem come from the nominal solve alone: effort's
     gradient against central differences as in the nominal problem (measured 4e-6; the
     coupled solve it replaces was 3.4e-3 off), and exactly independent of the add-on's k."""
-    _, res = _uncertain_grads(uncertain_case_i, PAPER_GAINS, "effort", ("a1", "a12", "k"))
+    [(_, res)] = _uncertain_grads(
+        uncertain_case_i, PAPER_GAINS, ["effort"], ("a1", "a12", "k")
+    ).values()
     for nm in ("a1", "a12"):
         assert res[nm][0] == pytest.approx(res[nm][1], rel=1e-4), nm
     assert res["k"] == (0.0, 0.0)
@@ -367,8 +368,8 @@ def test_uncertain_terms_match_central_differences_with_a_moderate_add_on(uncert
     """`track` and `Qu` w.r.t. a1, a12 and k, the add-on at eps = 1, beta = 10 (beta/eps = 10):
     reverse mode against central differences within 1e-4 (measured <= 1e-6)."""
     gains = {**PAPER_GAINS, "eps": 1.0, "beta": 10.0}
-    for term in ("track", "Qu"):
-        _, res = _uncertain_grads(uncertain_case_i, gains, term, ("a1", "a12", "k"))
+    grads = _uncertain_grads(uncertain_case_i, gains, ("track", "Qu"), ("a1", "a12", "k"))
+    for term, (_, res) in grads.items():
         for nm, (ad, fd) in res.items():
             assert ad == pytest.approx(fd, rel=1e-4), (term, nm, ad, fd)
 
@@ -408,8 +409,8 @@ def test_uncertain_terms_with_the_papers_add_on_match_central_differences(
         a12, k = 0.6 * np.sqrt(a1 * a2), rng.uniform(5.0, 20.0)
         draws.append({**PAPER_GAINS, "a1": a1, "a2": a2, "a12": a12, "k": k})
     for gains in draws:
-        for term in ("track", "Qu"):
-            val, res = _uncertain_grads((prob, gm), gains, term, ("a1", "a2", "a12", "k"))
+        grads = _uncertain_grads((prob, gm), gains, ("track", "Qu"), ("a1", "a2", "a12", "k"))
+        for term, (val, res) in grads.items():
             _assert_matches(term, val, res, gains)
 
 
@@ -422,8 +423,9 @@ def test_uncertain_forward_mode_matches_central_differences():
 
     prob, gm = make_problem("i", 10, 3.0, uncertain=True, mode="forward"), GainMap()
     z = {k: jnp.asarray(v) for k, v in gm.to_z(PAPER_GAINS).items()}
+    fd = _reference_fd(prob, gm, z, ("a12", "k"))
     for term in ("track", "Qu"):
         (val, aux), g = value_and_grad(prob, {term: 1.0}, gm, names=("a12", "k"))(z)
         assert bool(aux["ok"])
-        res = {nm: (float(g[nm]), _reference_fd(prob, gm, z, term, nm)) for nm in ("a12", "k")}
+        res = {nm: (float(g[nm]), fd(term, nm)) for nm in ("a12", "k")}
         _assert_matches(term, float(val), res, PAPER_GAINS)

@@ -478,7 +478,8 @@ def test_replayed_steps_keep_the_solution_and_give_the_forward_mode_gradient():
         return sol.ys[1][-1][0], sol
 
     k0 = jnp.asarray(10.0)
-    val, sol = jax.jit(J)(k0)
+    f = jax.jit(J)
+    val, sol = f(k0)
     val_r, sol_r = jax.jit(lambda k: J(k, replay=True))(k0)
     assert float(val_r) == pytest.approx(float(val), rel=1e-12)
     assert sol_r.result == diffrax.RESULTS.successful
@@ -486,7 +487,7 @@ def test_replayed_steps_keep_the_solution_and_give_the_forward_mode_gradient():
     assert int(sol_r.stats["num_rejected_steps"]) == int(sol.stats["num_rejected_steps"]) > 0
     g_rep = jax.jit(jax.grad(lambda k: J(k, replay=True)[0]))(k0)
     g_fwd = jax.jit(jax.jacfwd(lambda k: J(k, adjoint=diffrax.ForwardMode())[0]))(k0)
-    fd = (jax.jit(J)(k0 + 1e-4)[0] - jax.jit(J)(k0 - 1e-4)[0]) / 2e-4
+    fd = (f(k0 + 1e-4)[0] - f(k0 - 1e-4)[0]) / 2e-4
     assert float(g_rep) == pytest.approx(float(g_fwd), rel=1e-12)
     assert float(g_rep) == pytest.approx(float(fd), rel=3e-9)
     short = jax.jit(lambda k: J(k, replay=True, max_steps=50)[1])(k0)

@@ -45,9 +45,9 @@ class ReplaySteps(diffrax.AbstractStepSizeController):
 
 
 def replay_steps(sol: diffrax.Solution, t1) -> ReplaySteps:
-    """`ReplaySteps` of the accepted steps of `sol` (saved with `SubSaveAt(steps=True)`, its
-    first save), without tangents: the padding `inf` after the last one read as `t1`."""
-    ts = jax.lax.stop_gradient(sol.ts[0] if isinstance(sol.ts, (list, tuple)) else sol.ts)
+    """`ReplaySteps` of the accepted steps of `sol` (saved with `SaveAt(steps=True)` alone),
+    without tangents: the padding `inf` after the last one read as `t1`."""
+    ts = jax.lax.stop_gradient(sol.ts)
     return ReplaySteps(jnp.where(jnp.isfinite(ts), ts, t1))
 
 
