@@ -38,7 +38,7 @@ from ._damping import dissipation_rate
 from ._dynamics import energy, forward_dynamics
 from ._pendulum import Pendulum
 from ._robust import beta_required
-from ._solver import AbstractRosenbrock, Rodas5P, rosenbrock_stats
+from ._solver import AbstractRosenbrock, MonitoredSteps, Rodas5P, rosenbrock_stats
 from ._solver.replay import replay_steps, stop_gradients
 
 __all__ = [
@@ -101,6 +101,18 @@ class NominalLoop(eqx.Module):
                 dissipation=dissipation_rate(self.p, thetadot),
             )
         return out
+
+    def approach(self, t, y, args) -> Float[Array, ""]:
+        r"""$\log(\rho^2 + w^2)$, the sliding guard's scale-free distance $\rho$ from $A = 0$
+        (`AbstractLyapunov.sliding_motion`) against its band $w$ = `slide_width`: the
+        coordinate in which `solve_loop(approach_limit=...)` resolves the approach to the
+        manifold and the hand-over. 0 without a controller or with another guard."""
+        c = self.controller
+        if c is None or c.guard != "slide":
+            return jnp.zeros(())
+        theta, thetadot = self._state(y)
+        _, rho2, _ = c.V.sliding_motion(theta, thetadot, 0.0)
+        return jnp.log(rho2 + c.slide_width**2)
 
     def observe_manifold(self, t, y, args) -> dict[str, Array]:
         """`norm_A` and `V` alone (for saving at every step: the minimum of |A| is sharp)."""
@@ -249,6 +261,7 @@ def solve_loop(
     adjoint: diffrax.AbstractAdjoint | None = None,
     progress: bool = False,
     replay: bool = False,
+    approach_limit: float | None = None,
 ) -> diffrax.Solution:
     r"""Solve a closed loop over $[0, t_1]$: the one `diffrax.diffeqsolve` of pendax.
 
@@ -276,11 +289,18 @@ def solve_loop(
       solve's. The first solve cuts the tangents of `loop`'s array leaves and `y0`; a loop
       that closes over traced values instead (not an `eqx.Module`) gets the same gradient,
       but through a first solve that is differentiated too.
+    - `approach_limit`: also limit each step so that `loop.approach` (`NominalLoop`: the
+      log-distance from A = 0) changes by at most this much (`MonitoredSteps`): the approach
+      to the manifold, where the Jacobian grows like $1/|A|$, is then resolved for gradients
+      and not only for the state, and the steps there no longer depend on the round-off of
+      the error estimate (docs/tuning.md). The tuner's nominal solve uses it.
 
     **Returns:** the `diffrax.Solution`.
     """
     solver = Rodas5P() if solver is None else solver
     controller = stepsize_controller or diffrax.PIDController(rtol=rtol, atol=atol, dtmax=dtmax)
+    if approach_limit is not None:
+        controller = MonitoredSteps(controller, loop.approach, approach_limit)
     meter = diffrax.TqdmProgressMeter() if progress else diffrax.NoProgressMeter()
 
     def solve(f, y0, dt0, saveat, controller, adjoint):

@@ -85,13 +85,12 @@ OBJECTIVE_TERMS = ("effort", "peak", "settle", "terminal", "singular", "track", 
 
 UNCERTAIN_TERMS = ("track", "Qu")
 
-TUNE_RTOL, TUNE_ATOL = 1e-10, 1e-12
-"""The nominal tuning problem's default tolerances. The gradients go through frozen steps
-(diffrax's step control is not differentiated), and where the loop reaches A = 0 the torque
-falls by a factor ~5 within ~1e-4 s (the sliding guard's hand-over, `pendax._control`): the
-steps resolve that drop well enough for the objective before they do for its gradient. Effort's
-∂/∂a1 against central differences, T = 3 s: case (i) 4.5e-3 at rtol 1e-7, 2e-5 at 1e-9; case
-(ii) 2.0e-4 at 1e-9, 2e-5 at 1e-10, 4e-6 at 1e-11 (406, 648 and 1,033 steps)."""
+TUNE_RTOL, TUNE_ATOL = 1e-9, 1e-11  # the nominal tuning solve's, with TUNE_APPROACH_LIMIT
+TUNE_APPROACH_LIMIT = 0.03
+"""The nominal tuning solve's limit on the change of `NominalLoop.approach`, log(rho^2 + w^2),
+over one step (`solve_loop(approach_limit=...)`): the gradients go through frozen steps, and
+as the loop approaches A = 0 (Jacobian ~ 1/|A|) error control alone leaves them unresolved
+and set by round-off (docs/tuning.md, 'Gradients through the approach to A = 0')."""
 
 TUNE_ERROR_RTOL, TUNE_ERROR_ATOL = 1e-9, 1e-20
 """An uncertain tuning problem's default tolerances for the tracking error (`TrackingErrorLoop`).
@@ -104,9 +103,9 @@ class TuningProblem(eqx.Module):
     `p_actual` (uncertain only; a batch of pendulums with a leading axis for robust tuning,
     see `sample_actual_pendulums`), the start `theta0` at rest, the target `theta_f`, the
     horizon `t1`, the save grid `ts`, the A = 0 guard `delta`, the nominal solve's `rtol`,
-    `atol` and the tracking error's `error_rtol`, `error_atol` (uncertain), `max_steps`,
-    the first step `dt0`, the gradient `mode` ("reverse" or "forward"), for reverse mode
-    the number of step-loop `checkpoints` (None: diffrax's logarithmic default), and the
+    `atol` and `approach_limit`, the tracking error's `error_rtol`, `error_atol` (uncertain),
+    `max_steps`, the first step `dt0`, the gradient `mode` ("reverse" or "forward"), for
+    reverse mode the number of step-loop `checkpoints` (None: diffrax's default), and the
     `controller` template (None: `LyapunovController(V, delta=delta)`, the paper's; else a
     user's `LyapunovController` whose weight `N`, `guard`, `method` and sliding band are kept
     and whose quadratic V (Eq. 35) and `delta` are replaced by the tuned gains, `theta_f`
@@ -124,6 +123,7 @@ class TuningProblem(eqx.Module):
     error_rtol: Float[Array, ""]
     error_atol: Float[Array, ""]
     dt0: Float[Array, ""]
+    approach_limit: Float[Array, ""]
     uncertain: bool = eqx.field(static=True)
     batched: bool = eqx.field(static=True)
     max_steps: int = eqx.field(static=True)
@@ -155,6 +155,7 @@ def make_problem(
     error_atol: float | None = None,
     max_steps: int = 20_000,
     dt0: float | None = None,
+    approach_limit: float | None = None,
     delta: float | None = None,
     mode: str = "reverse",
     kappa_peak: float = 1.0,
@@ -187,11 +188,12 @@ def make_problem(
     output, then each actual pendulum's tracking error against it (`TrackingErrorLoop`, the
     sweeps' form): the nominal terms are those of the nominal problem and the error keeps its
     ~1e-10 digits. Tolerances: `rtol`/`atol` of the nominal solve (default `TUNE_RTOL`/
-    `TUNE_ATOL`, 1e-10/1e-12), `error_rtol`/`error_atol` of the tracking error (default
-    `TUNE_ERROR_RTOL`/`TUNE_ERROR_ATOL`, 1e-9/1e-20). `checkpoints` (reverse mode): `"auto"`
-    (one per step up to 4,096 for a single system, diffrax's logarithmic default for a batch),
-    an integer, or None (diffrax's default). Bad input is a
-    `ValueError` naming the argument, before any compute.
+    `TUNE_ATOL`, 1e-9/1e-11) and `approach_limit`, the most its log-distance from A = 0 may
+    change over a step (default `TUNE_APPROACH_LIMIT`, 0.03; inf: no limit; `solve_loop`);
+    `error_rtol`/`error_atol` of the tracking error (default `TUNE_ERROR_RTOL`/
+    `TUNE_ERROR_ATOL`, 1e-9/1e-20). `checkpoints` (reverse mode): `"auto"` (one per step up to
+    4,096 for a single system, diffrax's logarithmic default for a batch), an integer, or None
+    (diffrax's default). Bad input is a `ValueError` naming the argument, before any compute.
     """
     if mode not in ("reverse", "forward"):
         raise ValueError(f"mode: must be 'reverse' or 'forward', got {mode!r}.")
@@ -201,6 +203,8 @@ def make_problem(
                     ("error_atol", error_atol)):  # fmt: skip
         if v is not None and not (np.isfinite(v) and v > 0):
             raise ValueError(f"{name}: must be positive, got {v}.")
+    if approach_limit is not None and not approach_limit > 0:  # inf: no limit
+        raise ValueError(f"approach_limit: must be positive, got {approach_limit}.")
     if case not in PAPER_CASES:
         raise ValueError(f"case: must be one of {sorted(PAPER_CASES)}, got {case!r}.")
     if p is not None and not isinstance(p, Pendulum):
@@ -277,8 +281,8 @@ def make_problem(
         p_actual = None
     if delta is None:  # the controller's guard; with none, the default one's (as the paper's)
         delta = DEFAULT_DELTA if controller is None else controller.delta
-    f64 = lambda x: jnp.asarray(x, jnp.float64)  # traced: a new horizon or tolerance reuses
-    return TuningProblem(  # the compiled objective
+    f64 = lambda x: jnp.asarray(x, jnp.float64)  # traced: a new t1 or tolerance, no recompile
+    return TuningProblem(
         p=p,
         p_actual=p_actual,
         theta0=theta0,
@@ -291,6 +295,7 @@ def make_problem(
         error_rtol=f64(TUNE_ERROR_RTOL if error_rtol is None else error_rtol),
         error_atol=f64(TUNE_ERROR_ATOL if error_atol is None else error_atol),
         dt0=f64(1e-4 if dt0 is None else dt0),
+        approach_limit=f64(TUNE_APPROACH_LIMIT if approach_limit is None else approach_limit),
         uncertain=bool(uncertain),
         batched=batched,
         max_steps=int(max_steps),
@@ -378,7 +383,7 @@ def _nominal_run(gains, problem: TuningProblem, ctrl) -> tuple[Trajectory, diffr
     sol = solve_loop(
         loop, ((problem.theta0, z), jnp.zeros(2)), problem.t1, saveat=saveat, rtol=problem.rtol,
         atol=problem.atol, dt0=problem.dt0, max_steps=problem.max_steps,
-        adjoint=_adjoint(problem),
+        adjoint=_adjoint(problem), approach_limit=problem.approach_limit,
     )  # fmt: skip
     obs, (state_T, I) = sol.ys[0], sol.ys[1]
     r = obs["norm_A"] ** 2 / (2 * gains["a2"] * obs["V"])

@@ -263,14 +263,15 @@ class _Solved(NamedTuple):
 _RESULT_TREE = jax.tree.structure(diffrax.RESULTS.successful)
 
 
-def _solve(loop, y0, t1, saveat, solver, ss, dt0, max_steps, progress):
+def _solve(loop, y0, t1, saveat, solver, ss, dt0, max_steps, progress, approach_limit=None):
     """The solve as tuples and dicts of arrays (`_cache.cached_program`'s outputs)."""
     sol = solve_loop(loop, y0, t1, saveat=saveat, solver=solver, stepsize_controller=ss,
-                     dt0=dt0, max_steps=max_steps, progress=progress)  # fmt: skip
+                     dt0=dt0, max_steps=max_steps, progress=progress,
+                     approach_limit=approach_limit)  # fmt: skip
     return sol.ts, sol.ys, jax.tree.leaves(sol.result), solver_stats(solver, sol)
 
 
-def _timed_solve(loop, y0, t1, saveat, solver, ss, dt0, max_steps, progress):
+def _timed_solve(loop, y0, t1, saveat, solver, ss, dt0, max_steps, progress, approach_limit=None):
     """The jitted solve, its work counters and its wall time (compilation included on a first
     call); `t1` and `dt0` go in traced (`_traced`). Through the program cache where it is on,
     except for a progress meter (a host callback) and a user weight N (whose SPD check a
@@ -279,7 +280,7 @@ def _timed_solve(loop, y0, t1, saveat, solver, ss, dt0, max_steps, progress):
     cache = not progress and getattr(loop.controller, "N", None) is None
     ts, ys, result, stats = cached_program(
         _solve, loop, y0, _traced(t1), saveat, solver, ss, _traced(dt0), max_steps, progress,
-        cache=cache,
+        _traced(approach_limit), cache=cache,
     )  # fmt: skip
     jax.block_until_ready(ys)
     sol = _Solved(ts, ys, jax.tree.unflatten(_RESULT_TREE, result))
@@ -343,6 +344,7 @@ def simulate(
     throw: bool = True,
     progress: bool = False,
     V_tol: float | None = None,
+    approach_limit: float | None = None,
 ) -> NominalResult:
     """Simulate the nominal closed loop $M\\ddot\\theta = Q + Q^C$ from $(\\theta_0, \\dot\\theta_0)$,
     or the free pendulum $M\\ddot\\theta = Q$ (`controller=None`).
@@ -365,6 +367,10 @@ def simulate(
     - `progress`: diffrax's progress meter.
     - `V_tol`: how far V may leave $V_0e^{-\\alpha t}$ (`V_error`) before the run counts as
       failed; default `default_V_tol(rtol)` = max(50 rtol, 1e-4); unused by a free run.
+    - `approach_limit`: also limit each step so that the log-distance from A = 0
+      (`NominalLoop.approach`) changes by at most this much, as the tuner does
+      (`TUNE_APPROACH_LIMIT` = 0.03): for gradients through the run, whose steps must resolve
+      the approach to the manifold (docs/tuning.md); default None, no limit.
 
     `dtmax` (default 0.2 s; None: unbounded) caps the step: while the loop slides along A = 0
     the error estimate allows steps of 0.7 s, and one of them can jump over the exit from the
@@ -378,6 +384,8 @@ def simulate(
     **Returns:** a `NominalResult`.
     """
     _check_tolerances(rtol, atol, t1, dt0, dtmax)
+    if approach_limit is not None and not approach_limit > 0:  # inf: no limit
+        raise ValueError(f"approach_limit: must be positive, got {approach_limit}.")
     theta0 = _state_vector("theta0", theta0, p.n)
     thetadot0 = _state_vector("thetadot0", thetadot0, p.n, jnp.zeros(p.n))
     solver = Rodas5P() if solver is None else solver
@@ -399,7 +407,7 @@ def simulate(
         subs.append(diffrax.SubSaveAt(steps=True, fn=loop.observe_manifold))
     sol, stats, wall = _timed_solve(
         loop, (theta0, thetadot0), t1, diffrax.SaveAt(subs=subs), solver, ss, dt0, max_steps,
-        progress,
+        progress, approach_limit,
     )  # fmt: skip
     if free:
         V_err, V_tol = jnp.zeros(()), jnp.asarray(jnp.inf)

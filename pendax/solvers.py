@@ -13,6 +13,9 @@ float64), compatible with `jit`, `vmap`, `grad` (`RecursiveCheckpointAdjoint`, `
   approximation, so it reuses Jacobians across steps (policy and counters: `AbstractWMethod`).
   Worth it when the Jacobian dominates the cost and tolerances are moderate.
 - `rosenbrock_stats(solver, sol)`: steps, RHS and Jacobian evaluations, LU factorisations.
+- `MonitoredSteps(controller, monitor, limit)`: any adaptive step control, with steps also
+  limited so that a monitored scalar `monitor(t, y, args)` changes by at most `limit` over
+  each one (to resolve a sharp feature for derivatives, not only for the state).
 - `RosenbrockTableau`, `RosenbrockInterpolation`, `AbstractRosenbrock`, `AbstractWMethod`,
   `WState`: to define new methods from their coefficients.
 

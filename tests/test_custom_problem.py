@@ -17,7 +17,7 @@ import scipy.integrate
 from helpers import polygon_pendulum
 
 import pendax as px
-from pendax._objectives import TUNE_ATOL, TUNE_RTOL, start_gains
+from pendax._objectives import TUNE_APPROACH_LIMIT, TUNE_ATOL, TUNE_RTOL, start_gains
 
 # slow: compiling the reverse-mode objective of a new problem structure takes 20-100 s on two
 # cores; one xdist worker for the module, so its fixtures are computed once
@@ -56,6 +56,7 @@ def test_the_problem_is_the_users(problem, pendulum):
     assert start_gains(problem) == GAINS
     assert problem.controller is not None and float(problem.t1) == T
     assert (float(problem.rtol), float(problem.atol)) == (TUNE_RTOL, TUNE_ATOL)
+    assert float(problem.approach_limit) == TUNE_APPROACH_LIMIT
     # the same problem with the target given explicitly (and the controller's agreeing)
     same = px.make_problem(p=pendulum, theta_f=TARGET, controller=_controller(**GAINS), t1=T)
     np.testing.assert_array_equal(same.theta_f, problem.theta_f)
@@ -95,12 +96,10 @@ def test_gradient_matches_central_differences(at_start):
 def test_gradient_routes_agree_on_the_users_pendulum(problem, at_start):
     """Reverse mode under `jit` (the tuner's), reverse mode traced without an outer `jit` and
     forward mode agree through the hand-over at A = 0 (the issue: -1.04 under jit against
-    -0.862 eager for d terminal/d a12). Measured off `jit`: eager 2.2e-8 (a1, a2), 3.3e-7
-    (a12), bound 5e-6; forward 1.7e-6 (a1, a2), 2.6e-5 (a12), bound 1e-4 (before the
-    Rosenbrock stages ran in a scan: 3.7e-8 and 5.6e-7 — the round-off moved, not the
-    method). Each route is its own compiled program with its own adaptive steps through the
-    layer, so 1e-8 for every gain is not to be had (tests/test_singular_layer.py, cases
-    ii/iii)."""
+    -0.862 eager for d terminal/d a12). Measured off `jit`, a12: eager 1.3e-10, forward 1.3e-8
+    (a1 and a2 both within 1e-8); bounds 1e-8 and 1e-7; before the approach limit
+    (`TUNE_APPROACH_LIMIT`, rtol 1e-10) eager 2.2e-8 to 3.3e-7 and forward 1.7e-6 to 2.6e-5,
+    each route's steps through the approach set by its own round-off."""
     from pendax._objectives import _full_weights, _objective
 
     z0, ((value, _), g_jit), _ = at_start
@@ -113,8 +112,8 @@ def test_gradient_routes_agree_on_the_users_pendulum(problem, at_start):
     assert float(v_e) == pytest.approx(float(value), rel=1e-10)
     assert float(v_f) == pytest.approx(float(value), rel=1e-10)
     for nm in ("a1", "a2", "a12"):
-        assert float(g_eager[nm]) == pytest.approx(float(g_jit[nm]), rel=5e-6), nm
-        assert float(g_fwd[nm]) == pytest.approx(float(g_jit[nm]), rel=1e-4), nm
+        eager, forward = (abs(float(g[nm]) / float(g_jit[nm]) - 1.0) for g in (g_eager, g_fwd))
+        assert eager <= 1e-8 and forward <= 1e-7, (nm, eager, forward)
 
 
 def test_objective_equals_what_simulate_gives(problem, pendulum, at_start):
@@ -123,7 +122,10 @@ def test_objective_equals_what_simulate_gives(problem, pendulum, at_start):
     ctrl = _controller(a1=g["a1"], a2=g["a2"], a12=g["a12"], alpha=g["alpha"])
     fine = np.linspace(0.0, T, 3001)  # every 10th point is the problem's 301-point grid
     np.testing.assert_array_equal(fine[::10], problem.ts)
-    r = px.simulate(pendulum, ctrl, problem.theta0, t1=T, ts=fine, rtol=TUNE_RTOL, atol=TUNE_ATOL)
+    r = px.simulate(
+        pendulum, ctrl, problem.theta0, t1=T, ts=fine, rtol=TUNE_RTOL, atol=TUNE_ATOL,
+        dtmax=None, approach_limit=TUNE_APPROACH_LIMIT,
+    )  # fmt: skip
     assert bool(r.success) and float(np.max(np.asarray(r.slide))) == 1.0  # reaches A = 0
     t, Qc, V = (np.asarray(x) for x in (r.t, r.Q_c, r.V))
     e = np.asarray(r.theta[-1]) - TARGET

@@ -229,6 +229,12 @@ def test_slide_parameters_are_checked_and_traced():
     assert eqx.filter(px.LyapunovController(V, slide_rate=3e3), eqx.is_array).slide_rate is not None
 
 
+def _tight(prob):
+    """`prob` at rtol 1e-10 / atol 1e-12 (traced leaves: the same compiled objective), for
+    central differences whose noise, ~rtol |J| / 2h, lies below the 1e-4 they check."""
+    return eqx.tree_at(lambda p: (p.rtol, p.atol), prob, (jnp.asarray(1e-10), jnp.asarray(1e-12)))
+
+
 def _fd(J, z, name, h):
     zp, zm = dict(z), dict(z)
     zp[name] = z[name] + h
@@ -239,10 +245,11 @@ def _fd(J, z, name, h):
 @pytest.mark.parametrize("case,t1", [("i", 3.0), ("i", 25.0), ("ii", 25.0), ("iii", 25.0)])
 def test_gradients_through_the_hand_over_match_central_differences(case, t1):
     """Reverse-mode `value_and_grad` of every nominal term w.r.t. a1 and a12 against central
-    differences (h = 1e-4 in z), n = 10, the paper's gains, the tuner's defaults (rtol 1e-10);
-    every horizon crosses t* (0.65 s in case i; cases ii and iii at 3 s are
-    `test_gradients_agree_in_every_mode_and_with_differences`). Measured at rtol 1e-9: effort 2e-5 (3 s), 1e-5 (25 s),
-    the others ≤ 5e-6; settle's ∂/∂a1 is ~4e-7 against |J| = 53 (FD noise), hence the abs."""
+    differences (h = 1e-4 in z, at rtol 1e-10), n = 10, the paper's gains, the tuner's defaults
+    (rtol 1e-9, `TUNE_APPROACH_LIMIT`); every horizon crosses t* (0.65 s in case i; cases ii
+    and iii at 3 s are `test_gradients_agree_in_every_mode_and_with_differences`). Measured at
+    rtol 1e-9 without the approach limit: effort 2e-5 (3 s), 1e-5 (25 s), the others ≤ 5e-6;
+    settle's ∂/∂a1 is ~4e-7 against |J| = 53 (FD noise), hence the abs."""
     from pendax._gains import GainMap
     from pendax._objectives import make_objective, make_problem, value_and_grad
 
@@ -251,7 +258,7 @@ def test_gradients_through_the_hand_over_match_central_differences(case, t1):
     z = {k: jnp.asarray(v) for k, v in gm.to_z(dict(a1=1.0, a2=1.0, a12=0.5)).items()}
     for term in ("effort", "peak", "settle", "terminal", "singular"):
         vg = value_and_grad(prob, {term: 1.0}, gm, names=("a1", "a12"))
-        J = make_objective(prob, {term: 1.0}, gm)
+        J = make_objective(_tight(prob), {term: 1.0}, gm)
         (val, aux), g = vg(z)
         assert bool(aux["ok"])
         for name in ("a1", "a12"):
@@ -265,11 +272,14 @@ def test_gradients_agree_in_every_mode_and_with_differences(case):
     """Cases (ii) and (iii), n = 10, T = 3 s (through the hand-over), at the paper's gains and
     at random feasible ones: reverse mode of every nominal term against central differences
     w.r.t. a1, a2 and a12 (≤ 1e-4 relative); for their sum, reverse mode under `jit`, traced
-    without an outer `jit` and forward mode agree to the same 1e-4. Each route is its own
-    compiled program: the values differ in the last digits (7e-12), the adaptive steps with
-    them, and a gradient through frozen steps moves with the steps at the level it is off
-    central differences (measured, ∂/∂a1: eager 9e-6 and forward 1.3e-5 off `jit` in case
-    (ii), 1e-8 and 4e-7 in case (iii)), so 1e-8 between routes is not to be had."""
+    without an outer `jit` and forward mode agree to 1e-8. Each route is its own compiled
+    program with its own round-off; the tuner's approach limit (`TUNE_APPROACH_LIMIT`) makes
+    the steps of the approach to A = 0, where the gradient is sensitive to them, a function of
+    the state. Measured, traced / forward off `jit`: case (ii) 2.2e-12 / 3.8e-11 (paper's
+    gains), 3.5e-10 / 2.0e-10 (random); case (iii) 4.9e-11 / 8.4e-11 (paper's); without the
+    limit 1e-6 to 1e-5. Not met: case (iii) at the random gains, 1.4e-6 / 1.7e-6, from the
+    effort term alone (the others ≤ 2e-10) and unchanged at a limit of 0.01, so 1e-5 there:
+    some other part of that run's steps is set by round-off (not found; docs/tuning.md)."""
     from pendax._gains import GainMap
     from pendax._objectives import (
         _full_weights,
@@ -292,7 +302,7 @@ def test_gradients_agree_in_every_mode_and_with_differences(case):
         for term in terms:
             (val, aux), g = value_and_grad(rev, {term: 1.0}, gm)(z)
             assert bool(aux["ok"])
-            J = make_objective(rev, {term: 1.0}, gm)
+            J = make_objective(_tight(rev), {term: 1.0}, gm)
             for name in names:
                 fd = _fd(J, z, name, 1e-4)
                 tol = 1e-6 * abs(float(val)) + 1e-12
@@ -305,9 +315,10 @@ def test_gradients_agree_in_every_mode_and_with_differences(case):
         (val_e, _), g_eag = jax.value_and_grad(eager, has_aux=True)(z)
         assert float(val_f) == pytest.approx(float(val), rel=1e-10)  # programs compiled apart
         assert float(val_e) == pytest.approx(float(val), rel=1e-10)
+        bound = 1e-5 if (case, g0["a1"]) == ("iii", a1) else 1e-8
         for name in names:
-            assert float(g_eag[name]) == pytest.approx(float(g_rev[name]), rel=1e-4), name
-            assert float(g_fwd[name]) == pytest.approx(float(g_rev[name]), rel=1e-4), name
+            assert float(g_eag[name]) == pytest.approx(float(g_rev[name]), rel=bound), name
+            assert float(g_fwd[name]) == pytest.approx(float(g_rev[name]), rel=bound), name
 
 
 @pytest.fixture(scope="module")

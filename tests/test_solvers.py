@@ -605,3 +605,34 @@ def test_public_namespace():
     interp = ps.RosenbrockInterpolation(t0=1.0, t1=1.0, y0=y, y1=y, k=jnp.ones((1, 2)))
     np.testing.assert_array_equal(interp.evaluate(1.0), y)
     assert np.all(np.isfinite(jax.grad(lambda t: interp.evaluate(t).sum())(1.0)))
+
+
+def test_monitored_steps_limit_the_monitor_and_keep_the_solution():
+    """`MonitoredSteps` on y' = -y with the monitor log y (= -t): every accepted step changes
+    it by at most the limit, so no step exceeds 0.01 s, while the plain controller's steps
+    grow to ~0.2 s; the solution is the same to the tolerance (measured 1e-10 apart,
+    rtol 1e-8), and a limit of inf changes nothing (the same steps)."""
+
+    def f(t, y, args):
+        return -y
+
+    def solve(controller):
+        return diffrax.diffeqsolve(
+            diffrax.ODETerm(f), Rodas5P(), 0.0, 5.0, 1e-3, jnp.array([1.0, 2.0]),
+            stepsize_controller=controller, saveat=diffrax.SaveAt(t1=True, steps=True),
+        )  # fmt: skip
+
+    pid = diffrax.PIDController(rtol=1e-8, atol=1e-10)
+    monitor = lambda t, y, args: jnp.log(y[0])  # noqa: E731
+    plain = solve(pid)
+    limited = solve(ps.MonitoredSteps(pid, monitor, jnp.asarray(0.01)))
+    same = solve(ps.MonitoredSteps(pid, monitor, jnp.asarray(jnp.inf)))
+    ts = np.asarray(limited.ts)
+    h = np.diff(np.concatenate([[0.0], ts[np.isfinite(ts)]]))
+    assert h.max() <= 0.01 * (1 + 1e-12) and h.size >= 500
+    h_plain = np.diff(np.asarray(plain.ts)[np.isfinite(np.asarray(plain.ts))])
+    assert h_plain.max() > 0.1
+    y_end = np.asarray(limited.ys)[np.isfinite(ts)][-1]
+    np.testing.assert_allclose(y_end, np.array([1.0, 2.0]) * np.exp(-5.0), rtol=1e-7)
+    np.testing.assert_array_equal(np.asarray(same.ts), np.asarray(plain.ts))
+    assert int(same.stats["num_steps"]) == int(plain.stats["num_steps"])
