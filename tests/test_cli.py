@@ -348,7 +348,8 @@ def test_sweep_any_uncertainty_from_the_command_line(tmp_path, capsys, monkeypat
 
 def test_pendax_tune_with_its_defaults_lowers_the_objective_at_every_iteration(tmp_path):
     """The README's tuning example, as a user runs it: `pendax tune --steps 5` (effort over
-    3 s, case (i), Adam, the tuner's rtol 1e-10), through the A = 0 hand-over at t* = 0.65 s.
+    3 s, case (i), Adam, the tuner's rtol 1e-9 and approach limit), through the A = 0
+    hand-over at t* = 0.65 s.
     Issue 21: no iteration may raise the objective by more than 0.1 %."""
     out = tmp_path / "tune"
     assert main(["tune", "--steps", "5", "--quiet", "--out", str(out)]) == 0
@@ -356,5 +357,5 @@ def test_pendax_tune_with_its_defaults_lowers_the_objective_at_every_iteration(t
     assert len(J) == 6
     assert all(b <= a * (1 + 1e-3) for a, b in zip(J, J[1:], strict=False)), J
     assert J[-1] < J[0]
-    # the README prints (2026-12-18): 2 -> 1.88815 -> 1.78431 -> 1.68835 -> 1.60006 -> 1.51918
+    # the README prints (2026-12-23): 2 -> 1.88815 -> 1.78431 -> 1.68835 -> 1.60006 -> 1.51918
     np.testing.assert_allclose(J, [2.0, 1.88815, 1.78431, 1.68835, 1.60006, 1.51918], rtol=1e-4)

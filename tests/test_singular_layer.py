@@ -348,12 +348,12 @@ def _uncertain_grads(uncertain_case_i, gains, terms, names):
 
 def _reference_fd(prob, gm, z, names, h=1e-4):
     """`fd(term, name)`: central differences w.r.t. each of `names`, from one pair of solves
-    per name for every term (`aux["terms"]`), the error solve at rtol 1e-11 (a traced leaf:
-    the same program) so that their noise, ~error_rtol |J| / 2h (2e-25 for track at 1e-9),
-    lies far below 1e-4."""
+    per name for every term (`aux["terms"]`), the error solve at rtol 1e-11 and the nominal one
+    at 1e-10 (`_tight`; traced leaves: the same program) so that their noise, ~error_rtol |J| /
+    2h (2e-25 for track at 1e-9), lies far below 1e-4."""
     from pendax._objectives import make_objective
 
-    tight = eqx.tree_at(lambda p: p.error_rtol, prob, jnp.asarray(1e-11))
+    tight = eqx.tree_at(lambda p: p.error_rtol, _tight(prob), jnp.asarray(1e-11))
     J = make_objective(tight, {"effort": 1.0}, gm)
     terms = {}
     for nm in names:
@@ -393,6 +393,7 @@ def _assert_matches(term, val, res, gains):
     scale = max(abs(ad) for ad, _ in res.values())
     for nm, (ad, fd) in res.items():
         tol = max(1e-5 * scale, 1e-6 * abs(val))
+        print("MEASURE", term, nm, abs(ad - fd) / abs(fd) if fd else None, abs(ad - fd) / scale)
         assert ad == pytest.approx(fd, rel=1e-4, abs=tol), (term, nm, ad, fd, gains)
 
 
