@@ -393,7 +393,6 @@ def _assert_matches(term, val, res, gains):
     scale = max(abs(ad) for ad, _ in res.values())
     for nm, (ad, fd) in res.items():
         tol = max(1e-5 * scale, 1e-6 * abs(val))
-        print("MEASURE", term, nm, abs(ad - fd) / abs(fd) if fd else None, abs(ad - fd) / scale)
         assert ad == pytest.approx(fd, rel=1e-4, abs=tol), (term, nm, ad, fd, gains)
 
 
@@ -407,9 +406,12 @@ def test_uncertain_terms_with_the_papers_add_on_match_central_differences(
     differences, at the paper's gains and (3 s) at random feasible ones. The reverse pass runs
     through the accepted steps of the adaptive error solve (`solve_loop(replay=True)`); through
     the adaptive solve itself it was 3-15 % off, by an amount that moved with round-off (k 1.2 %
-    and a12 4.7 % here at 3 s). Measured: track <= 7.5e-5 (a2's at 3 s; the others <= 2.7e-5),
-    Qu <= 3.1e-5; Qu's d/dk is ~1e-9 against d/da12 = 0.85, so there the differences are
-    round-off (9e-7 of the largest partial)."""
+    and a12 4.7 % here at 3 s). Measured with the nominal at rtol 1e-10 (before 9e8bf8a):
+    track <= 7.5e-5 (a2's at 3 s; the others <= 2.7e-5), Qu <= 3.1e-5; Qu's d/dk is ~1e-9
+    against d/da12 = 0.85, so there the differences are round-off (9e-7 of the largest
+    partial). With the tuner's nominal at rtol 1e-9 and the differences' nominal there too,
+    track's d/da2 at 3 s read 1.9e-4 off; the differences now run the nominal at 1e-10
+    (`_reference_fd`) and the test passes (not re-measured)."""
     from pendax._objectives import make_problem
 
     prob, gm = uncertain_case_i
