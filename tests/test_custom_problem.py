@@ -193,6 +193,8 @@ def test_uncertainty_model_draws_around_the_users_pendulum(pendulum):
         (dict(uncertainty=px.paper_uncertainty(4)), "uncertainty: .* needs uncertain=True"),
         (dict(uncertain=True, p_actual=px.paper_pendulum(3)), "p_actual: must be a Pendulum of"),
         (dict(rtol=0.0), "rtol: must be positive"),
+        (dict(approach_limit=0.0), "approach_limit: must be positive"),
+        (dict(approach_limit=np.nan), "approach_limit: must be positive"),
         (
             dict(uncertain=True, p_actual=px.paper_pendulum(4), error_atol=-1e-20),
             "error_atol: must be positive",

@@ -154,6 +154,8 @@ def test_free_run_bad_input_is_refused_before_compute():
         px.simulate(p, None, THETA0, np.array([0, np.nan, 0, 0]), t1=1.0)
     with pytest.raises(ValueError, match="t1: must be positive"):
         px.simulate(p, None, THETA0, t1=-1.0)
+    with pytest.raises(ValueError, match="approach_limit: must be positive"):
+        px.simulate(p, None, THETA0, t1=1.0, approach_limit=-0.1)
 
 
 def test_controlled_run_energy_follows_the_torques_power(damped):
