@@ -63,7 +63,7 @@ from ._gains import GAIN_NAMES, GainMap, controllers
 from ._lyapunov import QuadraticLyapunov
 from ._paper import PAPER_CASES, paper_case
 from ._pendulum import Pendulum
-from ._simulate import _check_controller, _state_vector
+from ._simulate import _check_approach_limit, _check_controller, _state_vector
 from ._uncertainty import UncertaintyModel, sample_actual_pendulums
 
 __all__ = [
@@ -203,8 +203,7 @@ def make_problem(
                     ("error_atol", error_atol)):  # fmt: skip
         if v is not None and not (np.isfinite(v) and v > 0):
             raise ValueError(f"{name}: must be positive, got {v}.")
-    if approach_limit is not None and not approach_limit > 0:  # inf: no limit
-        raise ValueError(f"approach_limit: must be positive, got {approach_limit}.")
+    _check_approach_limit(approach_limit)
     if case not in PAPER_CASES:
         raise ValueError(f"case: must be one of {sorted(PAPER_CASES)}, got {case!r}.")
     if p is not None and not isinstance(p, Pendulum):

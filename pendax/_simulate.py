@@ -243,6 +243,12 @@ def _check_tolerances(rtol, atol, t1, dt0=None, dtmax=None):
             raise ValueError(f"{name}: must be positive (or None), got {v}.")
 
 
+def _check_approach_limit(approach_limit):
+    """`ValueError` unless None or positive (inf: no limit; `solve_loop(approach_limit=...)`)."""
+    if approach_limit is not None and not approach_limit > 0:
+        raise ValueError(f"approach_limit: must be positive, got {approach_limit}.")
+
+
 def _default_ts(t1: float, dt_save: float) -> np.ndarray:
     k = int(np.floor(t1 / dt_save + 1e-9))
     ts = np.arange(k + 1) * dt_save
@@ -384,8 +390,7 @@ def simulate(
     **Returns:** a `NominalResult`.
     """
     _check_tolerances(rtol, atol, t1, dt0, dtmax)
-    if approach_limit is not None and not approach_limit > 0:  # inf: no limit
-        raise ValueError(f"approach_limit: must be positive, got {approach_limit}.")
+    _check_approach_limit(approach_limit)
     theta0 = _state_vector("theta0", theta0, p.n)
     thetadot0 = _state_vector("thetadot0", thetadot0, p.n, jnp.zeros(p.n))
     solver = Rodas5P() if solver is None else solver
