@@ -38,7 +38,13 @@ from ._damping import dissipation_rate
 from ._dynamics import energy, forward_dynamics
 from ._pendulum import Pendulum
 from ._robust import beta_required
-from ._solver import AbstractRosenbrock, MonitoredSteps, Rodas5P, rosenbrock_stats
+from ._solver import (
+    AbstractRosenbrock,
+    MonitoredSteps,
+    QuantizedSteps,
+    Rodas5P,
+    rosenbrock_stats,
+)
 from ._solver.replay import replay_steps, stop_gradients
 
 __all__ = [
@@ -262,6 +268,7 @@ def solve_loop(
     progress: bool = False,
     replay: bool = False,
     approach_limit: float | None = None,
+    step_levels: int | None = None,
 ) -> diffrax.Solution:
     r"""Solve a closed loop over $[0, t_1]$: the one `diffrax.diffeqsolve` of pendax.
 
@@ -294,6 +301,10 @@ def solve_loop(
       to the manifold, where the Jacobian grows like $1/|A|$, is then resolved for gradients
       and not only for the state, and the steps there no longer depend on the round-off of
       the error estimate (docs/tuning.md). The tuner's nominal solve uses it.
+    - `step_levels`: round every step down to one of this many sizes per octave
+      (`QuantizedSteps`), so that two compiled programs of the solve (jit or not, forward or
+      reverse mode) take the same steps bit for bit and a gradient through them is the same
+      to round-off (docs/tuning.md). The tuner's solves use it (`TUNE_STEP_LEVELS`).
 
     **Returns:** the `diffrax.Solution`.
     """
@@ -301,6 +312,8 @@ def solve_loop(
     controller = stepsize_controller or diffrax.PIDController(rtol=rtol, atol=atol, dtmax=dtmax)
     if approach_limit is not None:
         controller = MonitoredSteps(controller, loop.approach, approach_limit)
+    if step_levels is not None:
+        controller = QuantizedSteps(controller, step_levels)
     meter = diffrax.TqdmProgressMeter() if progress else diffrax.NoProgressMeter()
 
     def solve(f, y0, dt0, saveat, controller, adjoint):

@@ -28,20 +28,17 @@ divided by its value at the initial gains, `normalize=True`):
 - any user function `extra(traj, gains) -> scalar` of the `Trajectory` and the gains dict
   (added to the weighted sum; it must be JAX-traceable).
 
-The integrals are not quadratures: the state is augmented with the running integrals, so
-they are exact to the solver's tolerance. The smooth max/min use the saved grid
-(`n_save` points, default 301 over $[0, T]$).
+The integrals are running integrals in the state (exact to the solver's tolerance, not
+quadratures); the smooth max/min use the saved grid (`n_save` points, default 301).
 
-**Gradients** go through the solver's internal numerics ("discretise then optimise"; the
-step-size choice is not differentiated, as in diffrax). The default reverse mode uses
-`diffrax.RecursiveCheckpointAdjoint`: for one system it keeps one checkpoint per step (up to
-4,096, a few kB each; `checkpoints=`), so the backward pass recomputes each step once; for a
-batch, a logarithmic number (diffrax's default), so memory stays small over many samples. It
-works with any diffrax solver, the Rosenbrock ones included (`BacksolveAdjoint` would
-integrate an adjoint ODE backwards through the stiff, nearly singular closed loop, which is
-both inexact and unstable here). `mode="forward"` uses `diffrax.ForwardMode` and
-`jax.jacfwd`: one tangent per tuned gain, cheaper for a handful of gains and no
-checkpointing at all.
+**Gradients** go through the solver's frozen steps ("discretise then optimise"; the step
+choice is not differentiated, as in diffrax), which both solves round to `TUNE_STEP_LEVELS`
+sizes per octave so that every route of a gradient takes the same ones. Reverse mode uses
+`diffrax.RecursiveCheckpointAdjoint` (one system: one checkpoint per step up to 4,096,
+`checkpoints=`; a batch: diffrax's logarithmic default), with any diffrax solver
+(`BacksolveAdjoint` would integrate an adjoint ODE backwards through the stiff, nearly singular
+loop: inexact and unstable here); `mode="forward"` uses `diffrax.ForwardMode`, one tangent
+per tuned gain.
 """
 
 from __future__ import annotations
@@ -64,6 +61,7 @@ from ._lyapunov import QuadraticLyapunov
 from ._paper import PAPER_CASES, paper_case
 from ._pendulum import Pendulum
 from ._simulate import _check_approach_limit, _check_controller, _state_vector
+from ._solver.quantized import check_levels
 from ._uncertainty import UncertaintyModel, sample_actual_pendulums
 
 __all__ = [
@@ -88,9 +86,12 @@ UNCERTAIN_TERMS = ("track", "Qu")
 TUNE_RTOL, TUNE_ATOL = 1e-9, 1e-11  # the nominal tuning solve's, with TUNE_APPROACH_LIMIT
 TUNE_APPROACH_LIMIT = 0.03
 """The nominal tuning solve's limit on the change of `NominalLoop.approach`, log(rho^2 + w^2),
-over one step (`solve_loop(approach_limit=...)`): the gradients go through frozen steps, and
-as the loop approaches A = 0 (Jacobian ~ 1/|A|) error control alone leaves them unresolved
-and set by round-off (docs/tuning.md, 'Gradients through the approach to A = 0')."""
+over one step (`solve_loop(approach_limit=...)`): as the loop approaches A = 0 (Jacobian ~
+1/|A|) error control alone leaves the derivative through the steps unresolved."""
+TUNE_STEP_LEVELS = 8
+"""The tuner's solves round each step down to one of 8 sizes per octave (`QuantizedSteps`):
+every route of a gradient (jit or not, reverse or forward) then takes the same steps, where
+round-off had moved them and the gradients 1e-6 apart (docs/tuning.md)."""
 
 TUNE_ERROR_RTOL, TUNE_ERROR_ATOL = 1e-9, 1e-20
 """An uncertain tuning problem's default tolerances for the tracking error (`TrackingErrorLoop`).
@@ -104,6 +105,7 @@ class TuningProblem(eqx.Module):
     see `sample_actual_pendulums`), the start `theta0` at rest, the target `theta_f`, the
     horizon `t1`, the save grid `ts`, the A = 0 guard `delta`, the nominal solve's `rtol`,
     `atol` and `approach_limit`, the tracking error's `error_rtol`, `error_atol` (uncertain),
+    the `step_levels` of both solves,
     `max_steps`, the first step `dt0`, the gradient `mode` ("reverse" or "forward"), for
     reverse mode the number of step-loop `checkpoints` (None: diffrax's default), and the
     `controller` template (None: `LyapunovController(V, delta=delta)`, the paper's; else a
@@ -132,6 +134,7 @@ class TuningProblem(eqx.Module):
     kappa_singular: float = eqx.field(static=True)
     checkpoints: int | None = eqx.field(static=True, default=None)
     controller: LyapunovController | None = None
+    step_levels: int | None = eqx.field(static=True, default=TUNE_STEP_LEVELS)
 
 
 def make_problem(
@@ -156,6 +159,7 @@ def make_problem(
     max_steps: int = 20_000,
     dt0: float | None = None,
     approach_limit: float | None = None,
+    step_levels: int | None = TUNE_STEP_LEVELS,
     delta: float | None = None,
     mode: str = "reverse",
     kappa_peak: float = 1.0,
@@ -191,7 +195,9 @@ def make_problem(
     `TUNE_ATOL`, 1e-9/1e-11) and `approach_limit`, the most its log-distance from A = 0 may
     change over a step (default `TUNE_APPROACH_LIMIT`, 0.03; inf: no limit; `solve_loop`);
     `error_rtol`/`error_atol` of the tracking error (default `TUNE_ERROR_RTOL`/
-    `TUNE_ERROR_ATOL`, 1e-9/1e-20). `checkpoints` (reverse mode): `"auto"` (one per step up to
+    `TUNE_ERROR_ATOL`, 1e-9/1e-20). `step_levels`: both solves round their steps down to one
+    of this many sizes per octave (default `TUNE_STEP_LEVELS`, 8; None: the error control's
+    own steps), so that every route of a gradient takes the same steps. `checkpoints` (reverse mode): `"auto"` (one per step up to
     4,096 for a single system, diffrax's logarithmic default for a batch), an integer, or None
     (diffrax's default). Bad input is a `ValueError` naming the argument, before any compute.
     """
@@ -204,6 +210,7 @@ def make_problem(
         if v is not None and not (np.isfinite(v) and v > 0):
             raise ValueError(f"{name}: must be positive, got {v}.")
     _check_approach_limit(approach_limit)
+    check_levels(step_levels, "step_levels")
     if case not in PAPER_CASES:
         raise ValueError(f"case: must be one of {sorted(PAPER_CASES)}, got {case!r}.")
     if p is not None and not isinstance(p, Pendulum):
@@ -217,9 +224,8 @@ def make_problem(
         _check_controller(p, controller)
         if not isinstance(controller.V, QuadraticLyapunov):
             raise ValueError(
-                "controller: the tuner tunes the gains of the quadratic V of Eq. 35 (a1, a2, "
-                f"a12, alpha), so controller.V must be a QuadraticLyapunov, got "
-                f"{type(controller.V).__name__}."
+                "controller: the tuner tunes the gains (a1, a2, a12, alpha) of Eq. 35's V, so "
+                f"controller.V must be a QuadraticLyapunov, got {type(controller.V).__name__}."
             )
     own = None if controller is None else controller.V.theta_f  # the controller's target
     if theta_f is None:
@@ -235,13 +241,9 @@ def make_problem(
         "theta0", theta0, n, pc.theta0 if pc is not None else static_equilibrium(p)
     )
     if np.array_equal(np.asarray(theta0), np.asarray(theta_f)):
-        raise ValueError(
-            "theta0: equals the target theta_f (V = 0 at the start: nothing to control)."
-        )
+        raise ValueError("theta0: equals the target theta_f (V = 0 at the start: no control).")
     if uncertainty is not None and not isinstance(uncertainty, UncertaintyModel):
-        raise ValueError(
-            f"uncertainty: must be an UncertaintyModel, got {type(uncertainty).__name__}."
-        )
+        raise ValueError(f"uncertainty: must be an UncertaintyModel, got {type(uncertainty)}.")
     if uncertainty is not None and uncertainty.draws_start:
         raise ValueError(
             "uncertainty: robust tuning draws the actual pendulums' parameters, each started on "
@@ -303,6 +305,7 @@ def make_problem(
         kappa_singular=float(kappa_singular),
         checkpoints=_checkpoints(checkpoints, batched, max_steps),
         controller=controller,
+        step_levels=step_levels,
     )
 
 
@@ -322,10 +325,8 @@ def _checkpoints(checkpoints, batched: bool, max_steps: int) -> int | None:
     logarithmic default for a batch (memory × samples)."""
     if checkpoints == "auto":
         return None if batched else min(int(max_steps), 4096)
-    ok = checkpoints is None or (
-        isinstance(checkpoints, (int, np.integer)) and not isinstance(checkpoints, bool)
-        and checkpoints >= 1
-    )  # fmt: skip
+    ok = checkpoints is None or (isinstance(checkpoints, (int, np.integer))
+                                 and not isinstance(checkpoints, bool) and checkpoints >= 1)  # fmt: skip
     if not ok:
         raise ValueError(
             f"checkpoints: must be a positive integer, None or 'auto', got {checkpoints!r}."
@@ -383,6 +384,7 @@ def _nominal_run(gains, problem: TuningProblem, ctrl) -> tuple[Trajectory, diffr
         loop, ((problem.theta0, z), jnp.zeros(2)), problem.t1, saveat=saveat, rtol=problem.rtol,
         atol=problem.atol, dt0=problem.dt0, max_steps=problem.max_steps,
         adjoint=_adjoint(problem), approach_limit=problem.approach_limit,
+        step_levels=problem.step_levels,
     )  # fmt: skip
     obs, (state_T, I) = sol.ys[0], sol.ys[1]
     r = obs["norm_A"] ** 2 / (2 * gains["a2"] * obs["V"])
@@ -408,7 +410,7 @@ def _tracking_run(
     sol = solve_loop(
         loop, ((z, z), jnp.zeros(2)), problem.t1, saveat=saveat, rtol=problem.error_rtol,
         atol=problem.error_atol, dt0=ERROR_DT0, max_steps=problem.max_steps,
-        adjoint=_adjoint(problem), replay=replay,
+        adjoint=_adjoint(problem), replay=replay, step_levels=problem.step_levels,
     )  # fmt: skip
     I = sol.ys[1][1][-1]
     ok = sol.result == diffrax.RESULTS.successful

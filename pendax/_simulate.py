@@ -32,6 +32,7 @@ from ._control import LyapunovController, SlidingModeController
 from ._lyapunov import scalar_value
 from ._pendulum import Pendulum
 from ._solver import Rodas5P
+from ._solver.quantized import check_levels
 
 __all__ = ["NominalResult", "UncertainResult", "simulate", "simulate_uncertain"]
 
@@ -269,15 +270,17 @@ class _Solved(NamedTuple):
 _RESULT_TREE = jax.tree.structure(diffrax.RESULTS.successful)
 
 
-def _solve(loop, y0, t1, saveat, solver, ss, dt0, max_steps, progress, approach_limit=None):
+def _solve(loop, y0, t1, saveat, solver, ss, dt0, max_steps, progress, approach_limit=None,
+           step_levels=None):  # fmt: skip
     """The solve as tuples and dicts of arrays (`_cache.cached_program`'s outputs)."""
     sol = solve_loop(loop, y0, t1, saveat=saveat, solver=solver, stepsize_controller=ss,
                      dt0=dt0, max_steps=max_steps, progress=progress,
-                     approach_limit=approach_limit)  # fmt: skip
+                     approach_limit=approach_limit, step_levels=step_levels)  # fmt: skip
     return sol.ts, sol.ys, jax.tree.leaves(sol.result), solver_stats(solver, sol)
 
 
-def _timed_solve(loop, y0, t1, saveat, solver, ss, dt0, max_steps, progress, approach_limit=None):
+def _timed_solve(loop, y0, t1, saveat, solver, ss, dt0, max_steps, progress, approach_limit=None,
+                 step_levels=None):  # fmt: skip
     """The jitted solve, its work counters and its wall time (compilation included on a first
     call); `t1` and `dt0` go in traced (`_traced`). Through the program cache where it is on,
     except for a progress meter (a host callback) and a user weight N (whose SPD check a
@@ -286,7 +289,7 @@ def _timed_solve(loop, y0, t1, saveat, solver, ss, dt0, max_steps, progress, app
     cache = not progress and getattr(loop.controller, "N", None) is None
     ts, ys, result, stats = cached_program(
         _solve, loop, y0, _traced(t1), saveat, solver, ss, _traced(dt0), max_steps, progress,
-        _traced(approach_limit), cache=cache,
+        _traced(approach_limit), step_levels, cache=cache,
     )  # fmt: skip
     jax.block_until_ready(ys)
     sol = _Solved(ts, ys, jax.tree.unflatten(_RESULT_TREE, result))
@@ -351,6 +354,7 @@ def simulate(
     progress: bool = False,
     V_tol: float | None = None,
     approach_limit: float | None = None,
+    step_levels: int | None = None,
 ) -> NominalResult:
     """Simulate the nominal closed loop $M\\ddot\\theta = Q + Q^C$ from $(\\theta_0, \\dot\\theta_0)$,
     or the free pendulum $M\\ddot\\theta = Q$ (`controller=None`).
@@ -377,6 +381,8 @@ def simulate(
       (`NominalLoop.approach`) changes by at most this much, as the tuner does
       (`TUNE_APPROACH_LIMIT` = 0.03): for gradients through the run, whose steps must resolve
       the approach to the manifold (docs/tuning.md); default None, no limit.
+    - `step_levels`: round every step down to one of this many sizes per octave, as the tuner
+      does (`TUNE_STEP_LEVELS` = 8; `QuantizedSteps`); default None, the error control's own.
 
     `dtmax` (default 0.2 s; None: unbounded) caps the step: while the loop slides along A = 0
     the error estimate allows steps of 0.7 s, and one of them can jump over the exit from the
@@ -391,6 +397,7 @@ def simulate(
     """
     _check_tolerances(rtol, atol, t1, dt0, dtmax)
     _check_approach_limit(approach_limit)
+    check_levels(step_levels, "step_levels")
     theta0 = _state_vector("theta0", theta0, p.n)
     thetadot0 = _state_vector("thetadot0", thetadot0, p.n, jnp.zeros(p.n))
     solver = Rodas5P() if solver is None else solver
@@ -412,7 +419,7 @@ def simulate(
         subs.append(diffrax.SubSaveAt(steps=True, fn=loop.observe_manifold))
     sol, stats, wall = _timed_solve(
         loop, (theta0, thetadot0), t1, diffrax.SaveAt(subs=subs), solver, ss, dt0, max_steps,
-        progress, approach_limit,
+        progress, approach_limit, step_levels,
     )  # fmt: skip
     if free:
         V_err, V_tol = jnp.zeros(()), jnp.asarray(jnp.inf)

@@ -16,6 +16,9 @@ float64), compatible with `jit`, `vmap`, `grad` (`RecursiveCheckpointAdjoint`, `
 - `MonitoredSteps(controller, monitor, limit)`: any adaptive step control, with steps also
   limited so that a monitored scalar `monitor(t, y, args)` changes by at most `limit` over
   each one (to resolve a sharp feature for derivatives, not only for the state).
+- `QuantizedSteps(controller, levels=8)`: any adaptive step control, with every step rounded
+  down to one of `levels` sizes per octave (`quantize_step`), so that programs that round
+  differently (jit or not, forward or reverse mode) take the same steps, bit for bit.
 - `RosenbrockTableau`, `RosenbrockInterpolation`, `AbstractRosenbrock`, `AbstractWMethod`,
   `WState`: to define new methods from their coefficients.
 

@@ -17,7 +17,13 @@ import scipy.integrate
 from helpers import polygon_pendulum
 
 import pendax as px
-from pendax._objectives import TUNE_APPROACH_LIMIT, TUNE_ATOL, TUNE_RTOL, start_gains
+from pendax._objectives import (
+    TUNE_APPROACH_LIMIT,
+    TUNE_ATOL,
+    TUNE_RTOL,
+    TUNE_STEP_LEVELS,
+    start_gains,
+)
 
 # slow: compiling the reverse-mode objective of a new problem structure takes 20-100 s on two
 # cores; one xdist worker for the module, so its fixtures are computed once
@@ -57,6 +63,7 @@ def test_the_problem_is_the_users(problem, pendulum):
     assert problem.controller is not None and float(problem.t1) == T
     assert (float(problem.rtol), float(problem.atol)) == (TUNE_RTOL, TUNE_ATOL)
     assert float(problem.approach_limit) == TUNE_APPROACH_LIMIT
+    assert problem.step_levels == TUNE_STEP_LEVELS
     # the same problem with the target given explicitly (and the controller's agreeing)
     same = px.make_problem(p=pendulum, theta_f=TARGET, controller=_controller(**GAINS), t1=T)
     np.testing.assert_array_equal(same.theta_f, problem.theta_f)
@@ -96,10 +103,11 @@ def test_gradient_matches_central_differences(at_start):
 def test_gradient_routes_agree_on_the_users_pendulum(problem, at_start):
     """Reverse mode under `jit` (the tuner's), reverse mode traced without an outer `jit` and
     forward mode agree through the hand-over at A = 0 (the issue: -1.04 under jit against
-    -0.862 eager for d terminal/d a12). Measured off `jit`, a12: eager 1.3e-10, forward 1.3e-8
-    (a1 and a2 both within 1e-8); bounds 1e-8 and 1e-7; before the approach limit
-    (`TUNE_APPROACH_LIMIT`, rtol 1e-10) eager 2.2e-8 to 3.3e-7 and forward 1.7e-6 to 2.6e-5,
-    each route's steps through the approach set by its own round-off."""
+    -0.862 eager for d terminal/d a12). Measured off `jit`: eager 5.3e-13, forward 9.9e-13
+    (a12; a1 and a2 ≤ 1.1e-13), bound 1e-11: the tuner's rounded steps (`TUNE_STEP_LEVELS`)
+    are the same in every route. With the approach limit alone: eager 1.3e-10, forward
+    1.3e-8; before it (rtol 1e-10) eager 2.2e-8 to 3.3e-7 and forward 1.7e-6 to 2.6e-5, each
+    route's steps through the approach set by its own round-off."""
     from pendax._objectives import _full_weights, _objective
 
     z0, ((value, _), g_jit), _ = at_start
@@ -113,7 +121,7 @@ def test_gradient_routes_agree_on_the_users_pendulum(problem, at_start):
     assert float(v_f) == pytest.approx(float(value), rel=1e-10)
     for nm in ("a1", "a2", "a12"):
         eager, forward = (abs(float(g[nm]) / float(g_jit[nm]) - 1.0) for g in (g_eager, g_fwd))
-        assert eager <= 1e-8 and forward <= 1e-7, (nm, eager, forward)
+        assert eager <= 1e-11 and forward <= 1e-11, (nm, eager, forward)
 
 
 def test_objective_equals_what_simulate_gives(problem, pendulum, at_start):
@@ -124,7 +132,7 @@ def test_objective_equals_what_simulate_gives(problem, pendulum, at_start):
     np.testing.assert_array_equal(fine[::10], problem.ts)
     r = px.simulate(
         pendulum, ctrl, problem.theta0, t1=T, ts=fine, rtol=TUNE_RTOL, atol=TUNE_ATOL,
-        dtmax=None, approach_limit=TUNE_APPROACH_LIMIT,
+        dtmax=None, approach_limit=TUNE_APPROACH_LIMIT, step_levels=TUNE_STEP_LEVELS,
     )  # fmt: skip
     assert bool(r.success) and float(np.max(np.asarray(r.slide))) == 1.0  # reaches A = 0
     t, Qc, V = (np.asarray(x) for x in (r.t, r.Q_c, r.V))
@@ -137,8 +145,9 @@ def test_objective_equals_what_simulate_gives(problem, pendulum, at_start):
         "peak": q.max() + np.log(np.sum(np.exp(q - q.max()))),  # kappa_peak = 1
     }
     # measured: effort 3.9e-6 (Simpson's rule across the hand-over's torque drop at A = 0),
-    # settle 3e-12, terminal 1e-13, peak 5e-10; the bounds are 10x those (1e-10 at least)
-    bounds = {"effort": 4e-5, "settle": 1e-10, "terminal": 1e-10, "peak": 5e-9}
+    # settle 1.3e-11, terminal 6.7e-13, peak 9.7e-13 (simulate with the tuner's rounded steps:
+    # the same steps); the bounds are about 10x those
+    bounds = {"effort": 4e-5, "settle": 1e-10, "terminal": 1e-11, "peak": 1e-11}
     for k, b in bounds.items():
         got = float(aux["terms"][k])
         assert abs(from_sim[k] - got) <= b * abs(got), (k, from_sim[k], got)
@@ -195,6 +204,8 @@ def test_uncertainty_model_draws_around_the_users_pendulum(pendulum):
         (dict(rtol=0.0), "rtol: must be positive"),
         (dict(approach_limit=0.0), "approach_limit: must be positive"),
         (dict(approach_limit=np.nan), "approach_limit: must be positive"),
+        (dict(step_levels=0), "step_levels: must be a positive integer"),
+        (dict(step_levels=2.5), "step_levels: must be a positive integer"),
         (
             dict(uncertain=True, p_actual=px.paper_pendulum(4), error_atol=-1e-20),
             "error_atol: must be positive",

@@ -156,6 +156,8 @@ def test_free_run_bad_input_is_refused_before_compute():
         px.simulate(p, None, THETA0, t1=-1.0)
     with pytest.raises(ValueError, match="approach_limit: must be positive"):
         px.simulate(p, None, THETA0, t1=1.0, approach_limit=-0.1)
+    with pytest.raises(ValueError, match="step_levels: must be a positive integer"):
+        px.simulate(p, None, THETA0, t1=1.0, step_levels=0)
 
 
 def test_controlled_run_energy_follows_the_torques_power(damped):

@@ -272,14 +272,13 @@ def test_gradients_agree_in_every_mode_and_with_differences(case):
     """Cases (ii) and (iii), n = 10, T = 3 s (through the hand-over), at the paper's gains and
     at random feasible ones: reverse mode of every nominal term against central differences
     w.r.t. a1, a2 and a12 (≤ 1e-4 relative); for their sum, reverse mode under `jit`, traced
-    without an outer `jit` and forward mode agree to 1e-8. Each route is its own compiled
-    program with its own round-off; the tuner's approach limit (`TUNE_APPROACH_LIMIT`) makes
-    the steps of the approach to A = 0, where the gradient is sensitive to them, a function of
-    the state. Measured, traced / forward off `jit`: case (ii) 2.2e-12 / 3.8e-11 (paper's
-    gains), 3.5e-10 / 2.0e-10 (random); case (iii) 4.9e-11 / 8.4e-11 (paper's); without the
-    limit 1e-6 to 1e-5. Not met: case (iii) at the random gains, 1.4e-6 / 1.7e-6, from the
-    effort term alone (the others ≤ 2e-10) and unchanged at a limit of 0.01, so 1e-5 there:
-    some other part of that run's steps is set by round-off (not found; docs/tuning.md)."""
+    without an outer `jit` and forward mode agree to 5e-11. Each route is its own compiled
+    program with its own round-off; the tuner rounds its steps to `TUNE_STEP_LEVELS` sizes
+    per octave, so every route takes the same steps. Measured, traced / forward off `jit`:
+    case (ii) 4.0e-12 / 3.3e-12 (paper's gains), 4.7e-12 / 5.3e-12 (random); case (iii)
+    4.0e-12 / 2.0e-12 (paper's), 1.9e-12 / 1.5e-12 (random). Without the rounding, with the
+    approach limit: 2e-12 to 3.5e-10, and 1.4e-6 / 1.7e-6 in case (iii) at the random gains
+    (the effort term); without either, 1e-6 to 1e-5 (docs/tuning.md)."""
     from pendax._gains import GainMap
     from pendax._objectives import (
         _full_weights,
@@ -315,10 +314,9 @@ def test_gradients_agree_in_every_mode_and_with_differences(case):
         (val_e, _), g_eag = jax.value_and_grad(eager, has_aux=True)(z)
         assert float(val_f) == pytest.approx(float(val), rel=1e-10)  # programs compiled apart
         assert float(val_e) == pytest.approx(float(val), rel=1e-10)
-        bound = 1e-5 if (case, g0["a1"]) == ("iii", a1) else 1e-8
         for name in names:
-            assert float(g_eag[name]) == pytest.approx(float(g_rev[name]), rel=bound), name
-            assert float(g_fwd[name]) == pytest.approx(float(g_rev[name]), rel=bound), name
+            assert float(g_eag[name]) == pytest.approx(float(g_rev[name]), rel=5e-11), name
+            assert float(g_fwd[name]) == pytest.approx(float(g_rev[name]), rel=5e-11), name
 
 
 @pytest.fixture(scope="module")

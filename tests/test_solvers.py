@@ -607,21 +607,21 @@ def test_public_namespace():
     assert np.all(np.isfinite(jax.grad(lambda t: interp.evaluate(t).sum())(1.0)))
 
 
+def _decay_with_steps(controller):
+    """y' = -y from (1, 2) over [0, 5] by Rodas5P with `controller`, saved at every step."""
+    return diffrax.diffeqsolve(
+        diffrax.ODETerm(lambda t, y, args: -y), Rodas5P(), 0.0, 5.0, 1e-3, jnp.array([1.0, 2.0]),
+        stepsize_controller=controller, saveat=diffrax.SaveAt(t1=True, steps=True),
+    )  # fmt: skip
+
+
 def test_monitored_steps_limit_the_monitor_and_keep_the_solution():
     """`MonitoredSteps` on y' = -y with the monitor log y (= -t): every accepted step changes
     it by at most the limit, so no step exceeds 0.01 s, while the plain controller's steps
     grow to ~0.2 s; the solution is the same to the tolerance (measured 1e-10 apart,
     rtol 1e-8), and a limit of inf changes nothing (the same steps)."""
 
-    def f(t, y, args):
-        return -y
-
-    def solve(controller):
-        return diffrax.diffeqsolve(
-            diffrax.ODETerm(f), Rodas5P(), 0.0, 5.0, 1e-3, jnp.array([1.0, 2.0]),
-            stepsize_controller=controller, saveat=diffrax.SaveAt(t1=True, steps=True),
-        )  # fmt: skip
-
+    solve = _decay_with_steps
     pid = diffrax.PIDController(rtol=1e-8, atol=1e-10)
     monitor = lambda t, y, args: jnp.log(y[0])  # noqa: E731
     plain = solve(pid)
@@ -636,3 +636,39 @@ def test_monitored_steps_limit_the_monitor_and_keep_the_solution():
     np.testing.assert_allclose(y_end, np.array([1.0, 2.0]) * np.exp(-5.0), rtol=1e-7)
     np.testing.assert_array_equal(np.asarray(same.ts), np.asarray(plain.ts))
     assert int(same.stats["num_steps"]) == int(plain.stats["num_steps"])
+
+
+def test_quantized_steps_are_levels_that_round_off_does_not_move():
+    """`QuantizedSteps` on y' = -y (Rodas5P, rtol 1e-8): a relative change of 1e-13 in the
+    tolerance, as round-off moves an error estimate, changes every step of the plain
+    controller (in the last digits) and none of the quantized one's; each quantized step is
+    one of the 8 sizes per octave (to the rounding of t0 + h), the solution is within the
+    tolerance (measured 2.6e-10 relative), and the quantized run takes at most 10 % more steps
+    (measured 40 against 38)."""
+
+    solve = _decay_with_steps
+
+    def times(sol):
+        ts = np.asarray(sol.ts)
+        return ts[np.isfinite(ts)]
+
+    rtol = 1e-8
+    plain = [solve(diffrax.PIDController(rtol=r, atol=1e-10)) for r in (rtol, rtol * (1 + 1e-13))]
+    quant = [
+        solve(ps.QuantizedSteps(diffrax.PIDController(rtol=r, atol=1e-10), 8))
+        for r in (rtol, rtol * (1 + 1e-13))
+    ]
+    assert not np.array_equal(times(plain[0]), times(plain[1]))
+    np.testing.assert_array_equal(times(quant[0]), times(quant[1]))
+    t = times(quant[0])
+    h = np.diff(np.concatenate([[0.0], t]))[:-1]  # the last step is clipped to t1
+    level = np.exp2(np.round(8 * np.log2(h)) / 8)
+    np.testing.assert_allclose(h, level, rtol=1e-9)
+    y_end = np.asarray(quant[0].ys)[np.isfinite(np.asarray(quant[0].ts))][-1]
+    np.testing.assert_allclose(y_end, np.array([1.0, 2.0]) * np.exp(-5.0), rtol=1e-9)
+    n_q, n_p = int(quant[0].stats["num_steps"]), int(plain[0].stats["num_steps"])
+    assert n_p <= n_q <= 1.1 * n_p
+    with pytest.raises(ValueError, match="levels: must be a positive integer"):
+        ps.QuantizedSteps(diffrax.PIDController(rtol=rtol, atol=1e-10), 0)
+    with pytest.raises(ValueError, match="step_ts/jump_ts"):
+        ps.QuantizedSteps(diffrax.PIDController(rtol=rtol, atol=1e-10, step_ts=[1.0]))

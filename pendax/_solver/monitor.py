@@ -5,13 +5,14 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import diffrax
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from .wrapped import AbstractWrappedController
 
-class MonitoredSteps(diffrax.AbstractAdaptiveStepSizeController):
+
+class MonitoredSteps(AbstractWrappedController):
     r"""An adaptive `controller` (e.g. `diffrax.PIDController`) whose steps are also limited so
     that `monitor(t, y, args)`, a scalar, changes by at most `limit` over each step.
 
@@ -34,24 +35,6 @@ class MonitoredSteps(diffrax.AbstractAdaptiveStepSizeController):
     controller: diffrax.AbstractAdaptiveStepSizeController
     monitor: Callable
     limit: Float[Array, ""]
-
-    @property
-    def rtol(self):
-        return self.controller.rtol
-
-    @property
-    def atol(self):
-        return self.controller.atol
-
-    @property
-    def norm(self):
-        return self.controller.norm
-
-    def wrap(self, direction):
-        return eqx.tree_at(lambda s: s.controller, self, self.controller.wrap(direction))
-
-    def init(self, terms, t0, t1, y0, dt0, args, func, error_order):
-        return self.controller.init(terms, t0, t1, y0, dt0, args, func, error_order)
 
     def adapt_step_size(
         self, t0, t1, y0, y1_candidate, args, y_error, error_order, controller_state
