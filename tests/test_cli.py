@@ -357,5 +357,5 @@ def test_pendax_tune_with_its_defaults_lowers_the_objective_at_every_iteration(t
     assert len(J) == 6
     assert all(b <= a * (1 + 1e-3) for a, b in zip(J, J[1:], strict=False)), J
     assert J[-1] < J[0]
-    # the README prints (2026-12-23): 2 -> 1.88815 -> 1.78431 -> 1.68835 -> 1.60006 -> 1.51918
+    # the README prints (2026-12-24): 2 -> 1.88815 -> 1.78431 -> 1.68835 -> 1.60006 -> 1.51918
     np.testing.assert_allclose(J, [2.0, 1.88815, 1.78431, 1.68835, 1.60006, 1.51918], rtol=1e-4)
