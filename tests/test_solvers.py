@@ -653,11 +653,9 @@ def test_quantized_steps_are_levels_that_round_off_does_not_move():
         return ts[np.isfinite(ts)]
 
     rtol = 1e-8
-    plain = [solve(diffrax.PIDController(rtol=r, atol=1e-10)) for r in (rtol, rtol * (1 + 1e-13))]
-    quant = [
-        solve(ps.QuantizedSteps(diffrax.PIDController(rtol=r, atol=1e-10), 8))
-        for r in (rtol, rtol * (1 + 1e-13))
-    ]
+    rtols = [jnp.asarray(r) for r in (rtol, rtol * (1 + 1e-13))]  # traced: one program each
+    plain = [solve(diffrax.PIDController(rtol=r, atol=1e-10)) for r in rtols]
+    quant = [solve(ps.QuantizedSteps(diffrax.PIDController(rtol=r, atol=1e-10), 8)) for r in rtols]
     assert not np.array_equal(times(plain[0]), times(plain[1]))
     np.testing.assert_array_equal(times(quant[0]), times(quant[1]))
     t = times(quant[0])
