@@ -244,6 +244,20 @@ def _check_tolerances(rtol, atol, t1, dt0=None, dtmax=None):
             raise ValueError(f"{name}: must be positive (or None), got {v}.")
 
 
+def _refuse_traced(what: str, **args) -> None:
+    """`ValueError` naming the first argument that holds a JAX tracer (`what` is called under
+    `jax.grad`, `jit` or `vmap`): it checks its run on the host, so it is not traceable."""
+    for name, v in args.items():
+        if any(isinstance(x, jax.core.Tracer) for x in jax.tree.leaves(v)):
+            raise ValueError(
+                f"{name}: is traced (under jax.grad, jit or vmap), but {what} checks its inputs "
+                "and its run on the host and is not differentiable; differentiate the tuning "
+                "problem of the same run instead: make_problem(p=..., controller=..., "
+                "theta0=..., t1=...) with value_and_grad, or trajectory and objective_terms "
+                "(docs/tuning.md)."
+            )
+
+
 def _check_approach_limit(approach_limit):
     """`ValueError` unless None or positive (inf: no limit; `solve_loop(approach_limit=...)`)."""
     if approach_limit is not None and not approach_limit > 0:
@@ -395,6 +409,8 @@ def simulate(
 
     **Returns:** a `NominalResult`.
     """
+    _refuse_traced("simulate", p=p, controller=controller, theta0=theta0, thetadot0=thetadot0,
+                   t1=t1, rtol=rtol, atol=atol)  # fmt: skip
     _check_tolerances(rtol, atol, t1, dt0, dtmax)
     _check_approach_limit(approach_limit)
     check_levels(step_levels, "step_levels")
@@ -499,6 +515,9 @@ def simulate_uncertain(
 
     **Returns:** an `UncertainResult`.
     """
+    _refuse_traced("simulate_uncertain", p=p, p_actual=p_actual, controller=controller, smc=smc,
+                   theta0=theta0, thetadot0=thetadot0, theta_a0=theta_a0,
+                   thetadot_a0=thetadot_a0, t1=t1, rtol=rtol, atol=atol)  # fmt: skip
     _check_tolerances(rtol, atol, t1, dt0)
     if p_actual.n != p.n:
         raise ValueError(f"p_actual: has n = {p_actual.n} bodies, the nominal pendulum has {p.n}.")

@@ -2,6 +2,8 @@
 batch of states — on a pendulum that is not the paper's: four bodies cut from mixed polygons
 (`helpers.polygon_pendulum`), every body with its own m, J, l, b and psi."""
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.integrate
@@ -172,3 +174,24 @@ def test_controlled_run_energy_follows_the_torques_power(damped):
     # bound is 10x that
     assert abs(gained) > 1.0
     assert abs(E[-1] - E[0] - gained) <= 1.7e-10 * abs(gained), (E[-1] - E[0], gained)
+
+
+def test_simulate_under_a_jax_transformation_is_refused_with_the_way_to_a_gradient():
+    """`simulate` and `simulate_uncertain` check their inputs and their run on the host, so a
+    traced argument (`jax.grad`, `jit`, `vmap`) is refused before any compute with a one-line
+    error that names it and points to the tuning problem, not JAX's ConcretizationTypeError
+    from deep inside."""
+    p = polygon_pendulum()
+    ctrl = px.LyapunovController(px.QuadraticLyapunov(3 * np.pi / 4, n=4, a1=2.0, a2=1.0, a12=0.8))
+
+    def run(a12):
+        V = px.QuadraticLyapunov(3 * np.pi / 4, n=4, a1=2.0, a2=1.0, a12=a12)
+        return px.simulate(p, px.LyapunovController(V), THETA0, t1=1.0).V[-1]
+
+    with pytest.raises(ValueError, match=r"^controller: is traced .* make_problem\(p=") as e:
+        jax.grad(run)(0.8)
+    assert "\n" not in str(e.value)
+    with pytest.raises(ValueError, match=r"^theta0: is traced .* simulate_uncertain"):
+        jax.jit(lambda th: px.simulate_uncertain(p, p, ctrl, None, th, t1=1.0).V)(THETA0)
+    with pytest.raises(ValueError, match=r"^t1: is traced"):
+        jax.vmap(lambda t: px.simulate(p, None, THETA0, t1=t).theta)(jnp.array([1.0, 2.0]))
