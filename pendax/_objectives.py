@@ -101,17 +101,16 @@ and the error is resolved relatively: `track` = ∫|e|² is then a smooth functi
 
 class TuningProblem(eqx.Module):
     """What is solved for each gain value: the nominal pendulum `p`, the actual one(s)
-    `p_actual` (uncertain only; a batch of pendulums with a leading axis for robust tuning,
-    see `sample_actual_pendulums`), the start `theta0` at rest, the target `theta_f`, the
-    horizon `t1`, the save grid `ts`, the A = 0 guard `delta`, the nominal solve's `rtol`,
-    `atol` and `approach_limit`, the tracking error's `error_rtol`, `error_atol` (uncertain),
-    the `step_levels` of both solves,
-    `max_steps`, the first step `dt0`, the gradient `mode` ("reverse" or "forward"), for
-    reverse mode the number of step-loop `checkpoints` (None: diffrax's default), and the
-    `controller` template (None: `LyapunovController(V, delta=delta)`, the paper's; else a
-    user's `LyapunovController` whose weight `N`, `guard`, `method` and sliding band are kept
-    and whose quadratic V (Eq. 35) and `delta` are replaced by the tuned gains, `theta_f`
-    and `delta` in each solve)."""
+    `p_actual` (uncertain only; a batch of pendulums with a leading axis for robust tuning, see
+    `sample_actual_pendulums`), the start `theta0` at rest, the target `theta_f`, the horizon
+    `t1`, the save grid `ts`, the A = 0 guard `delta`, the nominal solve's `rtol`, `atol` and
+    `approach_limit`, the tracking error's `error_rtol`, `error_atol` (uncertain), the
+    `step_levels` of both solves, `max_steps`, the first step `dt0`, the gradient `mode`
+    ("reverse" or "forward"), for reverse mode the number of step-loop `checkpoints` (None:
+    diffrax's default), and the `controller` template (None: `LyapunovController(V,
+    delta=delta)`, the paper's; else a user's `LyapunovController` whose weight `N`, `guard`,
+    `method` and sliding band are kept and whose quadratic V (Eq. 35) and `delta` are replaced
+    by the tuned gains, `theta_f` and `delta` in each solve)."""
 
     p: Pendulum
     p_actual: Pendulum | None
@@ -197,9 +196,10 @@ def make_problem(
     `error_rtol`/`error_atol` of the tracking error (default `TUNE_ERROR_RTOL`/
     `TUNE_ERROR_ATOL`, 1e-9/1e-20). `step_levels`: both solves round their steps down to one
     of this many sizes per octave (default `TUNE_STEP_LEVELS`, 8; None: the error control's
-    own steps), so that every route of a gradient takes the same steps. `checkpoints` (reverse mode): `"auto"` (one per step up to
-    4,096 for a single system, diffrax's logarithmic default for a batch), an integer, or None
-    (diffrax's default). Bad input is a `ValueError` naming the argument, before any compute.
+    own steps), so that every route of a gradient takes the same steps. `checkpoints`
+    (reverse mode): `"auto"` (one per step up to 4,096 for a single system, diffrax's
+    logarithmic default for a batch), an integer, or None (diffrax's default). Bad input is a
+    `ValueError` naming the argument, before any compute.
     """
     if mode not in ("reverse", "forward"):
         raise ValueError(f"mode: must be 'reverse' or 'forward', got {mode!r}.")
@@ -243,7 +243,7 @@ def make_problem(
     if np.array_equal(np.asarray(theta0), np.asarray(theta_f)):
         raise ValueError("theta0: equals the target theta_f (V = 0 at the start: no control).")
     if uncertainty is not None and not isinstance(uncertainty, UncertaintyModel):
-        raise ValueError(f"uncertainty: must be an UncertaintyModel, got {type(uncertainty)}.")
+        raise ValueError(f"uncertainty: an UncertaintyModel, not {type(uncertainty).__name__}.")
     if uncertainty is not None and uncertainty.draws_start:
         raise ValueError(
             "uncertainty: robust tuning draws the actual pendulums' parameters, each started on "
