@@ -93,10 +93,10 @@ TUNE_STEP_LEVELS = 8
 every route of a gradient (jit or not, reverse or forward) then takes the same steps, where
 round-off had moved them and the gradients 1e-6 apart (docs/tuning.md)."""
 
-TUNE_ERROR_RTOL, TUNE_ERROR_ATOL = 1e-9, 1e-20
-"""An uncertain tuning problem's default tolerances for the tracking error (`TrackingErrorLoop`).
-Under the paper's add-on the error is ~1e-10 rad, so the absolute tolerance sits far below it
-and the error is resolved relatively: `track` = ∫|e|² is then a smooth function of the gains."""
+TUNE_ERROR_RTOL, TUNE_ERROR_ATOL = 1e-10, 1e-20
+"""An uncertain tuning problem's default tolerances for the tracking error (`TrackingErrorLoop`):
+it is ~1e-10 rad and resolved relatively (atol far below it); at rtol 1e-9 its gradient moved
+with the steps (the routes 5.4e-8 apart), at 1e-10 the routes agree to 1.4e-10 (docs/tuning.md)."""
 
 
 class TuningProblem(eqx.Module):
@@ -194,7 +194,7 @@ def make_problem(
     `TUNE_ATOL`, 1e-9/1e-11) and `approach_limit`, the most its log-distance from A = 0 may
     change over a step (default `TUNE_APPROACH_LIMIT`, 0.03; inf: no limit; `solve_loop`);
     `error_rtol`/`error_atol` of the tracking error (default `TUNE_ERROR_RTOL`/
-    `TUNE_ERROR_ATOL`, 1e-9/1e-20). `step_levels`: both solves round their steps down to one
+    `TUNE_ERROR_ATOL`, 1e-10/1e-20). `step_levels`: both solves round their steps down to one
     of this many sizes per octave (default `TUNE_STEP_LEVELS`, 8; None: the error control's
     own steps), so that every route of a gradient takes the same steps. `checkpoints`
     (reverse mode): `"auto"` (one per step up to 4,096 for a single system, diffrax's
