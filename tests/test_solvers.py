@@ -621,12 +621,11 @@ def test_monitored_steps_limit_the_monitor_and_keep_the_solution():
     grow to ~0.2 s; the solution is the same to the tolerance (measured 1e-10 apart,
     rtol 1e-8), and a limit of inf changes nothing (the same steps)."""
 
-    solve = _decay_with_steps
     pid = diffrax.PIDController(rtol=1e-8, atol=1e-10)
     monitor = lambda t, y, args: jnp.log(y[0])  # noqa: E731
-    plain = solve(pid)
-    limited = solve(ps.MonitoredSteps(pid, monitor, jnp.asarray(0.01)))
-    same = solve(ps.MonitoredSteps(pid, monitor, jnp.asarray(jnp.inf)))
+    plain = _decay_with_steps(pid)
+    limited = _decay_with_steps(ps.MonitoredSteps(pid, monitor, jnp.asarray(0.01)))
+    same = _decay_with_steps(ps.MonitoredSteps(pid, monitor, jnp.asarray(jnp.inf)))
     ts = np.asarray(limited.ts)
     h = np.diff(np.concatenate([[0.0], ts[np.isfinite(ts)]]))
     assert h.max() <= 0.01 * (1 + 1e-12) and h.size >= 500
@@ -646,16 +645,17 @@ def test_quantized_steps_are_levels_that_round_off_does_not_move():
     tolerance (measured 2.6e-10 relative), and the quantized run takes at most 10 % more steps
     (measured 40 against 38)."""
 
-    solve = _decay_with_steps
-
     def times(sol):
         ts = np.asarray(sol.ts)
         return ts[np.isfinite(ts)]
 
     rtol = 1e-8
     rtols = [jnp.asarray(r) for r in (rtol, rtol * (1 + 1e-13))]  # traced: one program each
-    plain = [solve(diffrax.PIDController(rtol=r, atol=1e-10)) for r in rtols]
-    quant = [solve(ps.QuantizedSteps(diffrax.PIDController(rtol=r, atol=1e-10), 8)) for r in rtols]
+    plain = [_decay_with_steps(diffrax.PIDController(rtol=r, atol=1e-10)) for r in rtols]
+    quant = [
+        _decay_with_steps(ps.QuantizedSteps(diffrax.PIDController(rtol=r, atol=1e-10), 8))
+        for r in rtols
+    ]
     assert not np.array_equal(times(plain[0]), times(plain[1]))
     np.testing.assert_array_equal(times(quant[0]), times(quant[1]))
     t = times(quant[0])
