@@ -26,9 +26,9 @@ class SaveAtTrackOne:
     envelope_points: int = ENVELOPE_POINTS
 
     def __call__(self, shared, item):
-        nominal, p, controller, smc, theta_f, (t1, rtol, atol) = shared
+        nominal, drive, p, controller, smc, theta_f, (t1, rtol, atol) = shared
         p_actual, e0, edot0 = item
-        loop = TrackingErrorLoop(nominal, p, p_actual, controller, smc)
+        loop = TrackingErrorLoop(nominal, p, p_actual, controller, smc, drive=drive)
         grid = jnp.linspace(0.0, t1, self.envelope_points)
         saveat = diffrax.SaveAt(subs=[
             diffrax.SubSaveAt(steps=True, fn=loop.observe), diffrax.SubSaveAt(t1=True),

@@ -36,6 +36,7 @@ from jaxtyping import Array, Float
 from ._control import ControlDiagnostics, LyapunovController, SlidingModeController
 from ._damping import dissipation_rate
 from ._dynamics import energy, forward_dynamics
+from ._nominal_drive import NominalDrive, _nominal_state
 from ._pendulum import Pendulum
 from ._robust import beta_required
 from ._solver import (
@@ -204,6 +205,8 @@ class TrackingErrorLoop(eqx.Module):
     with the nominal state $\theta(t)$ from `nominal` (a `diffrax.Solution` of `NominalLoop`,
     with or without its integrals, saved with dense output). With `integrals` (static) the state
     is $(y, I)$, $\dot I = (\|e_a\|^2, \|Q^u\|^2)$ (the tuner's `track` and `Qu`).
+    With a `drive` (`tabulate_drive(nominal, p, controller)`, as the sweeps pass) the nominal
+    state, $Q^C$ and $M^{-1}(Q + Q^C)$ come from its series, not from the controller.
     """
 
     nominal: diffrax.Solution
@@ -212,20 +215,24 @@ class TrackingErrorLoop(eqx.Module):
     controller: LyapunovController
     smc: SlidingModeController
     integrals: bool = eqx.field(static=True, default=False)
+    drive: NominalDrive | None = None
 
-    def _nominal_state(self, t):
-        y = self.nominal.evaluate(t)
-        return y[0] if isinstance(y[0], tuple) else y  # ((theta, thetadot), I) with integrals
+    def _nominal(self, t):
+        """`(theta, thetadot, Q_c, thetadd)` of the nominal run at `t`."""
+        if self.drive is not None:
+            return self.drive.evaluate(t)
+        theta, thetadot = _nominal_state(self.nominal, t)
+        d = self.controller.diagnostics(self.p, theta, thetadot)
+        return theta, thetadot, d.Q_c, d.thetadd
 
     def _state(self, y):
         return y[0] if self.integrals else y
 
     def __call__(self, t, y, args):
-        theta, thetadot = self._nominal_state(t)
+        theta, thetadot, q_c, thetadd = self._nominal(t)
         e, edot = self._state(y)
-        d = self.controller.diagnostics(self.p, theta, thetadot)
         q_u = self.smc(e, edot)
-        eddot = forward_dynamics(self.p_actual, theta + e, thetadot + edot, d.Q_c + q_u) - d.thetadd
+        eddot = forward_dynamics(self.p_actual, theta + e, thetadot + edot, q_c + q_u) - thetadd
         if not self.integrals:
             return edot, eddot
         return (edot, eddot), jnp.stack([e @ e, q_u @ q_u])
@@ -233,12 +240,19 @@ class TrackingErrorLoop(eqx.Module):
     def observe(self, t, y, args) -> Float[Array, " 5"]:
         """The `TRACKING_STATS` at `(t, y)`: max |e_a|, max |ė_a|, ‖s‖, max |Q^u| and the
         right side of Eq. (53)."""
-        theta, thetadot = self._nominal_state(t)
+        theta, thetadot, q_c, thetadd = self._nominal(t)
         e, edot = self._state(y)
-        q_c = self.controller(self.p, theta, thetadot)
         q_u = self.smc(e, edot)
         beta = beta_required(
-            self.p, self.p_actual, self.smc.k, q_c, theta, thetadot, theta + e, thetadot + edot
+            self.p,
+            self.p_actual,
+            self.smc.k,
+            q_c,
+            theta,
+            thetadot,
+            theta + e,
+            thetadot + edot,
+            thetadd,
         )
         return jnp.stack([
             jnp.max(jnp.abs(e)), jnp.max(jnp.abs(edot)),

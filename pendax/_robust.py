@@ -25,15 +25,17 @@ def beta_required(
     thetadot: Float[Array, " n"],
     theta_a: Float[Array, " n"],
     thetadot_a: Float[Array, " n"],
+    thetadd: Float[Array, " n"] | None = None,
 ) -> Float[Array, ""]:
     r"""Right side of Eq. (53) at one instant: $(\|\delta\ddot q\| + k\|\dot e_a\|)/\lambda_{min}$,
 
     $\delta\ddot q = M_a^{-1}(Q_a + Q^C) - M^{-1}(Q + Q^C)$ (Eq. 54) and
-    $\lambda_{min} = \lambda_{min}(M_a^{-1}) = 1/\lambda_{max}(M_a)$.
+    $\lambda_{min} = \lambda_{min}(M_a^{-1}) = 1/\lambda_{max}(M_a)$; `thetadd`, where known, is
+    the nominal $M^{-1}(Q + Q^C)$.
     """
-    dq = forward_dynamics(p_actual, theta_a, thetadot_a, Q_c) - forward_dynamics(
-        p, theta, thetadot, Q_c
-    )
+    if thetadd is None:
+        thetadd = forward_dynamics(p, theta, thetadot, Q_c)
+    dq = forward_dynamics(p_actual, theta_a, thetadot_a, Q_c) - thetadd
     lam_max = largest_mass_eigenvalue(p_actual, theta_a)
     return (jnp.linalg.norm(dq) + k * jnp.linalg.norm(thetadot_a - thetadot)) * lam_max
 

@@ -9,10 +9,14 @@ tolerance); every sample integrates only its tracking error (`TrackingErrorLoop`
 Integrating the small error state keeps its ~1e-10 digits, which the actual state
 $\theta_a \approx 3$ rad at rtol 1e-7 would lose (measured: 3e-8 of spurious error); the nominal
 is fixed, so the error formulation's failure in a *coupled* solve does not arise. Per-sample
-numbers agree with the coupled `simulate_uncertain` (max |e_a| 1.50303e-10 vs 1.50306e-10 on
-one sample) and are taken at every accepted step of the error solve (`TrackingErrorLoop.observe`),
-reduced in the solver state as the solve goes (`pendax._solver.recording.Recording`: under
-`vmap`, diffrax's save buffers were copied at every step, 3/4 of a chunk's time).
+numbers agree with the coupled `simulate_uncertain` (sample 0 of seed 0, case i, 25 s: max
+|e_a| 1.19945e-10 vs 1.19932e-10, β required 66.18 vs 66.13) and are taken at every accepted
+step of the error solve (`TrackingErrorLoop.observe`), reduced in the solver state as the solve
+goes (`pendax._solver.recording.Recording`: under `vmap`, diffrax's save buffers were copied at
+every step, 3/4 of a chunk's time).
+What a sample reads off the nominal run (its state, $Q^C$ and accelerations) is tabulated once
+for all samples (`pendax._nominal_drive.tabulate_drive`), so no lane evaluates the controller
+(on that sample the exact route gives max |e_a| 3e-10 and β 2e-9 relative away).
 
 **Scale-out** (`pendax._distributed`): samples run in fixed-size chunks, each chunk split over
 the local devices, every device running the same compiled `vmap` program, and across processes
@@ -69,6 +73,7 @@ from ._distributed import (
     process_chunks,
     sweep_plan,
 )
+from ._nominal_drive import tabulate_drive
 from ._pendulum import Pendulum
 from ._simulate import _check_controller, _check_tolerances, _state_vector
 from ._solver import Rodas5P
@@ -135,9 +140,9 @@ class _TrackOne:
     envelope_points: int = ENVELOPE_POINTS
 
     def __call__(self, shared, item):
-        nominal, p, controller, smc, theta_f, (t1, rtol, atol) = shared
+        nominal, drive, p, controller, smc, theta_f, (t1, rtol, atol) = shared
         p_actual, e0, edot0 = item
-        loop = TrackingErrorLoop(nominal, p, p_actual, controller, smc)
+        loop = TrackingErrorLoop(nominal, p, p_actual, controller, smc, drive=drive)
         observe = lambda t, y: loop.observe(t, y, None)
 
         def fold(acc, t, y):  # at every accepted step: the maxima, and bounds_time's bookkeeping
@@ -366,7 +371,7 @@ def _sweep(
     pcount = jax.process_count()
     run = device_map(_TrackOne(int(max_steps), int(envelope_points)), tuple(devices))
     tol = tuple(jnp.asarray(x, jnp.float64) for x in (t1, rtol, atol))
-    shared = (nominal, p, controller, smc, theta_f, tol)
+    shared = (nominal, tabulate_drive(nominal, p, controller), p, controller, smc, theta_f, tol)
     times = np.linspace(0.0, float(t1), int(envelope_points))
 
     def compute(c):

@@ -19,6 +19,7 @@ import pytest
 
 import pendax as px
 from pendax import _sweep_stats, _sweeps
+from pendax._nominal_drive import tabulate_drive
 
 pytestmark = pytest.mark.slow  # paper-scale solves or subprocesses: not in `make test-fast`
 
@@ -510,7 +511,9 @@ def test_recording_gives_diffrax_saveat_numbers_in_the_paper_setting():
     _, acts = px.paper_uncertainty(n).sample(px_key(11), p, 64)
     e0 = jnp.where(jnp.arange(64)[:, None] % 2 == 0, 0.0, 3e-5) * jnp.ones((64, n))
     tol = tuple(jnp.asarray(x, jnp.float64) for x in (25.0, 1e-7, 1e-14))
-    shared = (nominal, p, case.controller, case.smc, case.controller.V.theta_f * jnp.ones(n), tol)
+    drive = tabulate_drive(nominal, p, case.controller)
+    theta_f = case.controller.V.theta_f * jnp.ones(n)
+    shared = (nominal, drive, p, case.controller, case.smc, theta_f, tol)
     batch = (acts, e0, jnp.zeros((64, n)))
     dev = tuple(jax.local_devices()[:1])
     new = device_map(_sweeps._TrackOne(20_000), dev)(shared, batch)
