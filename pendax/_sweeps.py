@@ -240,7 +240,8 @@ def sweep_pendulums(
     process runs every `process_count`-th chunk, and each round of
     chunks is all-gathered. Failures (`throw=False` per sample) are counted and reported with
     their parameters. `callback(done, total, elapsed_s)` follows this process's samples: after
-    each of its chunks, `done` of its `total` samples (padding apart) are finished.
+    each of its chunks, `done` of its `total` samples (padding apart) are finished and
+    handed to `sink` (and `checkpoint`).
     `params["theta0"]`, `params["thetadot0"]` `(samples, n)`, where given, are the actual
     systems' starts (default the nominal one).
 
@@ -394,11 +395,6 @@ def _sweep(
         out = compute(mine[r] if r < len(mine) else n_chunks - 1)
         el = time.perf_counter() - t_start
         done = sum(sizes[: r + 1])
-        if r < len(mine) and bar is not None:
-            bar.update(sizes[r])
-            bar.set_postfix(samples_per_s=f"{done / el:.2f}")
-        if r < len(mine) and callback is not None:
-            callback(done, total, el)
         try:
             got = gather_chunks({k: v[None] for k, v in out.items()}, pcount)  # (pcount, chunk)
         except Exception as err:  # the all-gather's transport failing: a peer is gone
@@ -410,6 +406,12 @@ def _sweep(
             ) from None
         for q, c in enumerate(range(r * pcount, min((r + 1) * pcount, n_chunks))):
             sink(_chunk(c, chunk, todo, start, {k: v[q] for k, v in got.items()}, times))
+        # reported once the sink has its chunk: what the progress counts is written
+        if r < len(mine) and bar is not None:
+            bar.update(sizes[r])
+            bar.set_postfix(samples_per_s=f"{done / el:.2f}")
+        if r < len(mine) and callback is not None:
+            callback(done, total, el)
         if r == 0:
             first = (
                 time.perf_counter() - t_start,
