@@ -51,15 +51,17 @@ def _child(chunk: int, samples: int, t1: float) -> None:
 
 
 def _program_rates(px, case, model, reps: int) -> dict:
-    """The sweep's 64-lane per-sample program (`_TrackOne`, `Recording`) and the same program
-    through diffrax's `SaveAt` (`_saveat_sweep`, the route before it), interleaved in this
-    process, best of `reps`; also each one's flops per lane and step (XLA's cost analysis of
-    one solver step)."""
+    """The sweep's 64-lane per-sample program (`_TrackOne`, `Recording`, the nominal drive), the
+    same program through diffrax's `SaveAt` (`_saveat_sweep`, the route before it) and the same
+    program with the controller evaluated at every stage (`drive=None`, the route before the
+    nominal drive), interleaved in this process, best of `reps`; the first call of each (its
+    compile) apart; also the flops per lane and step (XLA's cost analysis of one solver step)."""
     import jax
     import jax.numpy as jnp
 
     from pendax import _sweeps
     from pendax._distributed import LANES, device_map
+    from pendax._nominal_drive import tabulate_drive
 
     from ._saveat_sweep import SaveAtTrackOne
 
@@ -67,24 +69,33 @@ def _program_rates(px, case, model, reps: int) -> dict:
     nominal = px.solve_nominal_dense(p, case.controller, case.theta0, t1, 1e-10, 1e-12)
     _, acts = model.sample(jax.random.PRNGKey(2), p, LANES)
     tol = tuple(jnp.asarray(x, jnp.float64) for x in (t1, 1e-7, 1e-14))
-    shared = (nominal, p, case.controller, case.smc, case.controller.V.theta_f * jnp.ones(n), tol)
+    drive = tabulate_drive(nominal, p, case.controller)
+    theta_f = case.controller.V.theta_f * jnp.ones(n)
+    shared = (nominal, drive, p, case.controller, case.smc, theta_f, tol)
     batch = (acts, jnp.zeros((LANES, n)), jnp.zeros((LANES, n)))
     dev = tuple(jax.local_devices()[:1])
-    runs = {"recording": device_map(_sweeps._TrackOne(20_000), dev),
-            "saveat": device_map(SaveAtTrackOne(20_000), dev)}  # fmt: skip
-    out = {k: r(shared, batch) for k, r in runs.items()}  # compile
+    exact = (nominal, None, *shared[2:])
+    runs = {"recording": (device_map(_sweeps._TrackOne(20_000), dev), shared),
+            "saveat": (device_map(SaveAtTrackOne(20_000), dev), shared),
+            "exact": (device_map(_sweeps._TrackOne(20_000), dev), exact)}  # fmt: skip
+    out, first = {}, {}
+    for k, (r, sh) in runs.items():
+        t0 = time.perf_counter()
+        out[k] = jax.block_until_ready(r(sh, batch))
+        first[k] = time.perf_counter() - t0
     best = dict.fromkeys(runs, math.inf)
     for _ in range(reps):
-        for k, r in runs.items():
+        for k, (r, sh) in runs.items():
             t0 = time.perf_counter()
-            r(shared, batch)
+            jax.block_until_ready(r(sh, batch))
             best[k] = min(best[k], time.perf_counter() - t0)
+    first = {k: first[k] - best[k] for k in runs}
     steps = float(np.mean(out["recording"]["steps"]))
-    return dict(rates={k: LANES / w for k, w in best.items()}, steps=steps,
-                flops_per_step=_step_flops(case, nominal, acts), lanes=LANES)  # fmt: skip
+    return dict(rates={k: LANES / w for k, w in best.items()}, steps=steps, compile=first,
+                flops_per_step=_step_flops(case, nominal, drive, acts), lanes=LANES)  # fmt: skip
 
 
-def _step_flops(case, nominal, acts) -> float:
+def _step_flops(case, nominal, drive, acts) -> float:
     """Flops of one Rodas5P step of the tracking-error solve per lane (XLA's cost analysis
     of the 64-lane step: 8 stages, the Jacobian, the LU and its solves)."""
     import diffrax
@@ -97,7 +108,7 @@ def _step_flops(case, nominal, acts) -> float:
     n = case.p.n
 
     def step(pa, y):
-        loop = TrackingErrorLoop(nominal, case.p, pa, case.controller, case.smc)
+        loop = TrackingErrorLoop(nominal, case.p, pa, case.controller, case.smc, drive=drive)
         term = diffrax.ODETerm(loop)
         return Rodas5P().step(term, 1.0, 1.1, y, None, None, False)[0]
 
@@ -181,6 +192,13 @@ def run(quick: bool) -> list[dict]:
                        baseline_value=old, ratio=new / old, quick=quick, headline=True,
                        details=f"best of interleaved runs; {pr['steps']:.1f} steps a sample; "
                                "per-sample numbers identical (tests/test_sweeps.py)"))  # fmt: skip
+    ex = pr["rates"]["exact"]
+    recs.append(record(NAME, "the 64-lane per-sample program, the nominal drive", new, "samples/s",
+                       baseline="the same program evaluating the controller at every stage",
+                       baseline_value=ex, ratio=new / ex, quick=quick,
+                       details=f"best of interleaved runs; compile {pr['compile']['recording']:.1f} s "
+                               f"against {pr['compile']['exact']:.1f} s; numbers within the error "
+                               "solve's tolerance (tests/test_nominal_drive.py)"))  # fmt: skip
     peak = _peak_gflops(1024 if quick else 2048, 3)
     per_sample = pr["flops_per_step"] * pr["steps"]
     achieved = per_sample * new / 1e9
