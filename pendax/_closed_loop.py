@@ -36,7 +36,7 @@ from jaxtyping import Array, Float
 from ._control import ControlDiagnostics, LyapunovController, SlidingModeController
 from ._damping import dissipation_rate
 from ._dynamics import energy, forward_dynamics
-from ._nominal_drive import NominalDrive, _nominal_state
+from ._nominal_drive import NominalDrive, exact_drive
 from ._pendulum import Pendulum
 from ._robust import beta_required
 from ._solver import (
@@ -221,9 +221,7 @@ class TrackingErrorLoop(eqx.Module):
         """`(theta, thetadot, Q_c, thetadd)` of the nominal run at `t`."""
         if self.drive is not None:
             return self.drive.evaluate(t)
-        theta, thetadot = _nominal_state(self.nominal, t)
-        d = self.controller.diagnostics(self.p, theta, thetadot)
-        return theta, thetadot, d.Q_c, d.thetadd
+        return exact_drive(self.nominal, self.p, self.controller, t)
 
     def _state(self, y):
         return y[0] if self.integrals else y
@@ -243,17 +241,8 @@ class TrackingErrorLoop(eqx.Module):
         theta, thetadot, q_c, thetadd = self._nominal(t)
         e, edot = self._state(y)
         q_u = self.smc(e, edot)
-        beta = beta_required(
-            self.p,
-            self.p_actual,
-            self.smc.k,
-            q_c,
-            theta,
-            thetadot,
-            theta + e,
-            thetadot + edot,
-            thetadd,
-        )
+        beta = beta_required(self.p, self.p_actual, self.smc.k, q_c, theta, thetadot, theta + e,
+                             thetadot + edot, thetadd)  # fmt: skip
         return jnp.stack([
             jnp.max(jnp.abs(e)), jnp.max(jnp.abs(edot)),
             jnp.linalg.norm(self.smc.sliding_variable(e, edot)), jnp.max(jnp.abs(q_u)), beta,

@@ -40,7 +40,14 @@ from jaxtyping import Array, Float
 from ._control import LyapunovController
 from ._pendulum import Pendulum
 
-__all__ = ["DRIVE_DEGREE", "DRIVE_RTOL", "DRIVE_WARN", "NominalDrive", "tabulate_drive"]
+__all__ = [
+    "DRIVE_DEGREE",
+    "DRIVE_RTOL",
+    "DRIVE_WARN",
+    "NominalDrive",
+    "exact_drive",
+    "tabulate_drive",
+]
 
 DRIVE_DEGREE = 9
 """The degree of the Chebyshev series on each interval of a `NominalDrive`."""
@@ -76,19 +83,18 @@ class NominalDrive(eqx.Module):
         return v[:n], v[n : 2 * n], v[2 * n : 3 * n], v[3 * n :]
 
 
-def _nominal_state(nominal: diffrax.Solution, t):
+def exact_drive(nominal: diffrax.Solution, p: Pendulum, controller: LyapunovController, t):
+    """`(theta, thetadot, Q_c, thetadd)` at `t` from the dense output and the controller: what
+    a `NominalDrive` tabulates."""
     y = nominal.evaluate(t)
-    return y[0] if isinstance(y[0], tuple) else y  # ((theta, thetadot), I) with integrals
+    theta, thetadot = y[0] if isinstance(y[0], tuple) else y  # ((theta, thetadot), I)
+    d = controller.diagnostics(p, theta, thetadot)
+    return theta, thetadot, d.Q_c, d.thetadd
 
 
 @eqx.filter_jit
 def _exact(nominal, p, controller, ts):
-    def one(t):
-        theta, thetadot = _nominal_state(nominal, t)
-        d = controller.diagnostics(p, theta, thetadot)
-        return jnp.concatenate([theta, thetadot, d.Q_c, d.thetadd])
-
-    return jax.vmap(one)(ts)
+    return jax.vmap(lambda t: jnp.concatenate(exact_drive(nominal, p, controller, t)))(ts)
 
 
 def tabulate_drive(
@@ -137,7 +143,6 @@ def tabulate_drive(
         ee = (ee / scale).max(axis=(1, 2))
         c1, c2, e1, e2 = cc[: idx.size], cc[idx.size :], ee[: idx.size], ee[idx.size :]
         better = (np.maximum(e1, e2) < 0.5 * err[idx]) & (m > a[idx]) & (m < b[idx])
-        active[:] = False
         split = idx[better]
         if split.size == 0:
             break
@@ -151,10 +156,10 @@ def tabulate_drive(
         order = np.argsort(a, kind="stable")
         a, b, c, err, active = a[order], b[order], c[order], err[order], active[order]
     if err.max() > DRIVE_WARN:
-        at = float(a[np.argmax(err)])
+        worst = float(a[np.argmax(err)])
         warnings.warn(
             f"The nominal drive's series are off by {err.max():.1e} of the peak near t = "
-            f"{at:.6g} s (the nominal control is not smooth there); the sweep's samples see "
+            f"{worst:.6g} s (the nominal control is not smooth there); the sweep's samples see "
             "that error in their driving term.",
             stacklevel=3,
         )
