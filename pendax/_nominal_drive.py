@@ -152,7 +152,9 @@ def tabulate_drive(
         b = np.concatenate([b[keep], m[better], b[split]])
         c = np.concatenate([c[keep], c1[better], c2[better]])
         err = np.concatenate([err[keep], e1[better], e2[better]])
-        active = np.concatenate([active[keep], e1[better] > DRIVE_RTOL, e2[better] > DRIVE_RTOL])
+        # only the new halves are tried again: an interval that halving did not improve is final
+        active = np.concatenate([np.zeros(int(keep.sum()), bool), e1[better] > DRIVE_RTOL,
+                                 e2[better] > DRIVE_RTOL])  # fmt: skip
         order = np.argsort(a, kind="stable")
         a, b, c, err, active = a[order], b[order], c[order], err[order], active[order]
     if err.max() > DRIVE_WARN:
