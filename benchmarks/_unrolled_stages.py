@@ -15,7 +15,7 @@ from pendax._solver import Rodas5P
 class UnrolledRodas5P(Rodas5P):
     """`Rodas5P` with the stage loop unrolled in Python."""
 
-    def _stages(self, tab, solve, g, t0, h_t, h, x0, g0, g_t):
+    def _stages(self, tab, solve, g, t0, h_t, h, x0, g0, g_t, prefetch=None):
         ks = []
         for i in range(tab.num_stages):
             if i == 0:

@@ -198,6 +198,16 @@ ERROR_DT0 = 1e-6
 sliding-mode add-on's rate β/ε (1e9 /s with the paper's ε, β) sets how fast it moves."""
 
 
+class _GivenNominal(eqx.Module):
+    """A `TrackingErrorLoop` at one time, with the nominal run there given (`time_data`)."""
+
+    loop: TrackingErrorLoop
+    nominal_at_t: tuple
+
+    def __call__(self, t, y, args):
+        return self.loop.given_nominal(self.nominal_at_t, y)
+
+
 class TrackingErrorLoop(eqx.Module):
     r"""Tracking-error dynamics of one actual system against a fixed nominal run,
     $y = (e_a, \dot e_a)$:
@@ -227,13 +237,26 @@ class TrackingErrorLoop(eqx.Module):
         return y[0] if self.integrals else y
 
     def __call__(self, t, y, args):
-        theta, thetadot, q_c, thetadd = self._nominal(t)
+        return self.given_nominal(self._nominal(t), y)
+
+    def given_nominal(self, nominal_at_t, y):
+        """The field at the nominal run's `(theta, thetadot, Q_c, thetadd)` of its time."""
+        theta, thetadot, q_c, thetadd = nominal_at_t
         e, edot = self._state(y)
         q_u = self.smc(e, edot)
         eddot = forward_dynamics(self.p_actual, theta + e, thetadot + edot, q_c + q_u) - thetadd
         if not self.integrals:
             return edot, eddot
         return (edot, eddot), jnp.stack([e @ e, q_u @ q_u])
+
+    def time_data(self, t):
+        """What the field reads at `t` alone, the nominal run there; `at_data` takes it back.
+        A Rosenbrock step reads it at its stage times before its stage scan
+        (`pendax._solver.rosenbrock`)."""
+        return self._nominal(t)
+
+    def at_data(self, data) -> _GivenNominal:
+        return _GivenNominal(self, data)
 
     def observe(self, t, y, args) -> Float[Array, " 5"]:
         """The `TRACKING_STATS` at `(t, y)`: max |e_a|, max |ė_a|, ‖s‖, max |Q^u| and the

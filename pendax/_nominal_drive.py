@@ -83,10 +83,34 @@ class NominalDrive(eqx.Module):
         return v[:n], v[n : 2 * n], v[2 * n : 3 * n], v[3 * n :]
 
 
+def _row(x: Array, i: Array) -> Array:
+    """`x[i]` as a gather of one row, whose transpose is a scatter-add (not the dynamic
+    update slice of `x[i]`'s): a reverse pass that accumulates the cotangent of `x` over many
+    steps then updates the one row in place."""
+    return jnp.take(x, jnp.reshape(i, (1,)), axis=0, mode="clip")[0]
+
+
+def dense_evaluate(sol: diffrax.Solution, t) -> Array:
+    """`sol.evaluate(t)` (diffrax's `DenseInterpolation`, the same operations) with the step's
+    times and coefficients read by `_row`. Read inside a differentiated solve, diffrax's
+    indexing made its reverse pass rebuild the whole `max_steps`-long cotangent of the dense
+    output at every step of that solve (3 ms a step for the tuner's 20,000-step buffers)."""
+    it = sol.interpolation
+    t = t * it.direction
+    ts = it.ts
+    outside = (it.ts_size <= 1) | (t < ts[0]) | (t > _row(ts, it.ts_size - 1))
+    t = jnp.where(outside, jnp.nan, t)
+    i = jnp.clip(jnp.searchsorted(ts, t, side="left") - 1, min=0, max=it.ts_size - 2)
+    infos = jax.tree.map(lambda x: _row(x, i), it.infos)
+    out = it.interpolation_cls(t0=_row(ts, i), t1=_row(ts, i + 1), **infos).evaluate(t)
+    trivial = (t == it.t0_if_trivial) & (it.ts_size == 1)
+    return jax.tree.map(lambda y0, y: jnp.where(trivial, y0, y), it.y0_if_trivial, out)
+
+
 def exact_drive(nominal: diffrax.Solution, p: Pendulum, controller: LyapunovController, t):
     """`(theta, thetadot, Q_c, thetadd)` at `t` from the dense output and the controller: what
     a `NominalDrive` tabulates."""
-    y = nominal.evaluate(t)
+    y = dense_evaluate(nominal, t)
     theta, thetadot = y[0] if isinstance(y[0], tuple) else y  # ((theta, thetadot), I)
     d = controller.diagnostics(p, theta, thetadot)
     return theta, thetadot, d.Q_c, d.thetadd

@@ -231,6 +231,23 @@ def _step_setup(terms, t0, t1, y0):
     return control, x0, unravel, is_complex, t0, t1, t1 - t0
 
 
+def _time_local(terms):
+    """`(prefetch, local)` for a vector field that reads fixed functions of time (pendax's
+    `TrackingErrorLoop`: `time_data(t)`, and `at_data(data)`, the field with those values
+    given), else None: `prefetch(ts)` reads them at the times `ts` (vmapped) and
+    `local(data)` is `terms` with that field. A reverse pass through a `lax.scan` that reads a
+    large array (a nominal run's dense output) rebuilds the array's whole cotangent at every
+    step; read before the stage scan, its cotangent is updated in place (docs/tuning.md)."""
+    wrapped = hasattr(terms, "term") and hasattr(terms, "direction")  # diffrax's WrapTerm
+    vf = getattr(terms.term if wrapped else terms, "vector_field", None)
+    if not (hasattr(vf, "time_data") and hasattr(vf, "at_data")):
+        return None
+    direction = terms.direction if wrapped else 1
+    where = (lambda tm: tm.term.vector_field) if wrapped else (lambda tm: tm.vector_field)
+    prefetch = lambda ts: jax.vmap(vf.time_data)(ts * direction)
+    return prefetch, lambda data: eqx.tree_at(where, terms, vf.at_data(data))
+
+
 def _ravel(tree):
     """Ravel a PyTree of floating arrays into one real vector: `(x, unravel, is_complex)`.
 
@@ -441,7 +458,7 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
 
         return solve
 
-    def _stages(self, tab, solve, g, t0, h_t, h, x0, g0, g_t):
+    def _stages(self, tab, solve, g, t0, h_t, h, x0, g0, g_t, prefetch=None):
         """The `s` stage solves of the W-transformed scheme, multiplied through by h:
         `(I/γ - h J) U_i = g(t0 + c_i h, x0 + Σ_j a_ij U_j) + h d_i g_t + Σ_j C_ij U_j` with
         `g = h f`, `g_t = h ∂f/∂t`; returns `(K (s, n), y1, y1 - ŷ1)`.
@@ -450,25 +467,31 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
         far, zeros after them), so the vector field is traced and compiled once per step, not
         `s - 1` times. The step agrees with the written-out one to round-off, not bit for bit
         (XLA fuses the two programs differently; `benchmarks/_unrolled_stages.py`, compile
-        times and run time of both in `benchmarks/bench_compile.py`)."""
+        times and run time of both in `benchmarks/bench_compile.py`). With `prefetch`
+        (`_time_local`), what the field reads at the stage times alone is read before the
+        scan and handed to `g` as its `data`."""
         dtype = x0.dtype
         a, C, d = (jnp.asarray(x, dtype) for x in (tab.a, tab.C, tab.d))
         c = jnp.asarray(tab.c, jnp.result_type(t0))
         K = jnp.zeros((tab.num_stages, x0.shape[0]), dtype)
         K = K.at[0].set(solve(g0 + (d[0] * h) * g_t))
 
-        def stage(K, i):
+        ts = t0 + c[1:] * h_t
+        data = None if prefetch is None else prefetch(ts)
+
+        def stage(K, x):
+            i, t, data_i = x
             # sums term by term (a zero coefficient adds an exact 0), not as `a[i] @ K`: no
             # dot product whose summation XLA may choose by the batch size under `vmap`
             ui = x0
             for j in range(tab.num_stages - 1):
                 ui = ui + a[i, j] * K[j]
-            rhs = g(t0 + c[i] * h_t, ui) + (d[i] * h) * g_t
+            rhs = g(t, ui, data_i) + (d[i] * h) * g_t
             for j in range(tab.num_stages - 1):
                 rhs = rhs + C[i, j] * K[j]
             return K.at[i].set(solve(rhs)), None
 
-        K, _ = jax.lax.scan(stage, K, jnp.arange(1, tab.num_stages))
+        K, _ = jax.lax.scan(stage, K, (jnp.arange(1, tab.num_stages), ts, data))
         y1 = x0 + jnp.asarray(tab.b, dtype) @ K
         err = jnp.asarray(tab.b_error, dtype) @ K
         return K, y1, err
@@ -484,8 +507,11 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
         # g(t, y) = f(t, y) * h (via vf_prod, so that wrapped/reversed terms work). The
         # W-transformed scheme multiplied through by h reads
         #   (I/γ - ∂g/∂y) U_i = g(t_i, u_i) + h d_i ∂g/∂t + Σ_j C_ij U_j.
-        def g(t, y_flat):
-            out = terms.vf_prod(t, unravel(y_flat), args, control)
+        local = _time_local(terms)
+
+        def g(t, y_flat, data=None):
+            tm = terms if data is None else local[1](data)
+            out = tm.vf_prod(t, unravel(y_flat), args, control)
             return _ravel_like(out, dtype, is_complex)
 
         # ∂g/∂t by one JVP and ∂g/∂y by jacfwd at fixed t: terms that depend on t only (the
@@ -495,7 +521,9 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
         g_y = jax.jacfwd(lambda y: g(t0, y))(x0)
         w = jnp.eye(n, dtype=dtype) / tab.gamma - g_y
         solve = self._solver_for(w, x0)
-        K, y1_flat, err_flat = self._stages(tab, solve, g, t0, h_t, h, x0, g0, g_t)
+        K, y1_flat, err_flat = self._stages(
+            tab, solve, g, t0, h_t, h, x0, g0, g_t, None if local is None else local[0]
+        )
         k_dense = jnp.asarray(tab.H, dtype) @ K  # (q, n)
 
         finite = jnp.all(jnp.isfinite(K))

@@ -174,7 +174,7 @@ class AbstractWMethod(AbstractRosenbrock):
         w = jnp.eye(n, dtype=dtype) / tab.gamma - hc * jac
         solve = self._solver_for(w, x0)
 
-        def g(t, x):
+        def g(t, x, data=None):
             return hc * f(t, x)
 
         K, y1_flat, err_flat = self._stages(tab, solve, g, t0, h_t, h, x0, hc * f0, hc * f_t)
