@@ -5,7 +5,8 @@ probe in fresh processes on it and on the current working tree, alternating `--r
 (so both see the same machine load), with the same Python and packages. The probe uses only
 the public API that both revisions have: the nominal and uncertain case (i) (the whole
 `simulate` / `simulate_uncertain` call, diagnostics included, median of 5 after a compiling
-call), sweep throughput (n = 10, 25 s, chunk 64, 128 samples, 1 device) and forward dynamics
+call), sweep throughput (n = 10, 25 s, chunk 64, 128 samples, 1 device), one reverse-mode
+`value_and_grad` of the tuner's uncertain problem (case i, `track` over 2 s) and forward dynamics
 per state (`jit(vmap)` over 256 states) at n = 10 and n = 100. Prints a Markdown table of the
 medians over rounds and the ratio after/before (< 1: faster after).
 """
@@ -48,6 +49,14 @@ px.sweep(case.p, case.controller, case.smc, case.theta0, model, 64, seed=1, chun
 t0 = time.perf_counter()
 px.sweep(case.p, case.controller, case.smc, case.theta0, model, 128, seed=2, chunk_size=64)
 out["sweep throughput, chunk 64 (samples/s)"] = 128 / (time.perf_counter() - t0)
+try:  # the tuner's uncertain problem (a revision without it reads nan)
+    prob, gm = px.make_problem("i", 10, 2.0, uncertain=True), px.GainMap()
+    z = {k: jnp.asarray(v) for k, v in gm.to_z(dict(a1=1.0, a2=1.0, a12=0.5, k=10.0, eps=1e-4,
+                                                     beta=1e5)).items()}
+    vg = px.value_and_grad(prob, {"track": 1.0}, gm)
+    out["uncertain case (i), T = 2 s, value_and_grad of track (s)"] = med(lambda: vg(z)[1], 3)
+except (AttributeError, TypeError):
+    out["uncertain case (i), T = 2 s, value_and_grad of track (s)"] = float("nan")
 for n in (10, 100):
     p = px.paper_case("i", n=n).p
     rng = np.random.default_rng(n)
