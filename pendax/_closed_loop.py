@@ -227,8 +227,10 @@ class TrackingErrorLoop(eqx.Module):
     integrals: bool = eqx.field(static=True, default=False)
     drive: NominalDrive | None = None
 
-    def _nominal(self, t):
-        """`(theta, thetadot, Q_c, thetadd)` of the nominal run at `t`."""
+    def time_data(self, t):
+        """`(theta, thetadot, Q_c, thetadd)` of the nominal run at `t`: what the field reads at
+        `t` alone (`at_data` takes it back). A Rosenbrock step reads it at its stage times
+        before its stage scan (`pendax._solver.rosenbrock`)."""
         if self.drive is not None:
             return self.drive.evaluate(t)
         return exact_drive(self.nominal, self.p, self.controller, t)
@@ -237,7 +239,7 @@ class TrackingErrorLoop(eqx.Module):
         return y[0] if self.integrals else y
 
     def __call__(self, t, y, args):
-        return self.given_nominal(self._nominal(t), y)
+        return self.given_nominal(self.time_data(t), y)
 
     def given_nominal(self, nominal_at_t, y):
         """The field at the nominal run's `(theta, thetadot, Q_c, thetadd)` of its time."""
@@ -249,19 +251,13 @@ class TrackingErrorLoop(eqx.Module):
             return edot, eddot
         return (edot, eddot), jnp.stack([e @ e, q_u @ q_u])
 
-    def time_data(self, t):
-        """What the field reads at `t` alone, the nominal run there; `at_data` takes it back.
-        A Rosenbrock step reads it at its stage times before its stage scan
-        (`pendax._solver.rosenbrock`)."""
-        return self._nominal(t)
-
     def at_data(self, data) -> _GivenNominal:
         return _GivenNominal(self, data)
 
     def observe(self, t, y, args) -> Float[Array, " 5"]:
         """The `TRACKING_STATS` at `(t, y)`: max |e_a|, max |ė_a|, ‖s‖, max |Q^u| and the
         right side of Eq. (53)."""
-        theta, thetadot, q_c, thetadd = self._nominal(t)
+        theta, thetadot, q_c, thetadd = self.time_data(t)
         e, edot = self._state(y)
         q_u = self.smc(e, edot)
         beta = beta_required(self.p, self.p_actual, self.smc.k, q_c, theta, thetadot, theta + e,

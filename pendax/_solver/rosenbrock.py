@@ -234,14 +234,14 @@ def _step_setup(terms, t0, t1, y0):
 def _time_local(terms):
     """`(prefetch, local)` for a vector field that reads fixed functions of time (pendax's
     `TrackingErrorLoop`: `time_data(t)`, and `at_data(data)`, the field with those values
-    given), else None: `prefetch(ts)` reads them at the times `ts` (vmapped) and
+    given), else `(None, None)`: `prefetch(ts)` reads them at the times `ts` (vmapped) and
     `local(data)` is `terms` with that field. A reverse pass through a `lax.scan` that reads a
     large array (a nominal run's dense output) rebuilds the array's whole cotangent at every
     step; read before the stage scan, its cotangent is updated in place (docs/tuning.md)."""
     wrapped = hasattr(terms, "term") and hasattr(terms, "direction")  # diffrax's WrapTerm
     vf = getattr(terms.term if wrapped else terms, "vector_field", None)
     if not (hasattr(vf, "time_data") and hasattr(vf, "at_data")):
-        return None
+        return None, None
     direction = terms.direction if wrapped else 1
     where = (lambda tm: tm.term.vector_field) if wrapped else (lambda tm: tm.vector_field)
     prefetch = lambda ts: jax.vmap(vf.time_data)(ts * direction)
@@ -507,10 +507,10 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
         # g(t, y) = f(t, y) * h (via vf_prod, so that wrapped/reversed terms work). The
         # W-transformed scheme multiplied through by h reads
         #   (I/γ - ∂g/∂y) U_i = g(t_i, u_i) + h d_i ∂g/∂t + Σ_j C_ij U_j.
-        local = _time_local(terms)
+        prefetch, local = _time_local(terms)
 
         def g(t, y_flat, data=None):
-            tm = terms if data is None else local[1](data)
+            tm = terms if data is None else local(data)
             out = tm.vf_prod(t, unravel(y_flat), args, control)
             return _ravel_like(out, dtype, is_complex)
 
@@ -521,9 +521,7 @@ class AbstractRosenbrock(diffrax.AbstractAdaptiveSolver):
         g_y = jax.jacfwd(lambda y: g(t0, y))(x0)
         w = jnp.eye(n, dtype=dtype) / tab.gamma - g_y
         solve = self._solver_for(w, x0)
-        K, y1_flat, err_flat = self._stages(
-            tab, solve, g, t0, h_t, h, x0, g0, g_t, None if local is None else local[0]
-        )
+        K, y1_flat, err_flat = self._stages(tab, solve, g, t0, h_t, h, x0, g0, g_t, prefetch)
         k_dense = jnp.asarray(tab.H, dtype) @ K  # (q, n)
 
         finite = jnp.all(jnp.isfinite(K))

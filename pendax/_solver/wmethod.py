@@ -37,6 +37,7 @@ from .rosenbrock import (
     _ravel,
     _ravel_like,
     _step_setup,
+    _time_local,
     _warn_precision,
 )
 
@@ -174,10 +175,16 @@ class AbstractWMethod(AbstractRosenbrock):
         w = jnp.eye(n, dtype=dtype) / tab.gamma - hc * jac
         solve = self._solver_for(w, x0)
 
-        def g(t, x, data=None):
-            return hc * f(t, x)
+        prefetch, local = _time_local(terms)
 
-        K, y1_flat, err_flat = self._stages(tab, solve, g, t0, h_t, h, x0, hc * f0, hc * f_t)
+        def g(t, x, data=None):
+            if data is None:
+                return hc * f(t, x)
+            return hc * self._unit_vf(local(data), args, unravel, dtype, is_complex, control)(t, x)
+
+        K, y1_flat, err_flat = self._stages(
+            tab, solve, g, t0, h_t, h, x0, hc * f0, hc * f_t, prefetch
+        )
         f1 = f(t1, y1_flat)  # the next step's f0
         k_dense = jnp.asarray(tab.H, dtype) @ K
 
