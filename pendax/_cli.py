@@ -194,7 +194,7 @@ def _sweep(args) -> int:
             res = px.sweep(
                 case.p, case.controller, case.smc, case.theta0, model, args.samples, args.seed,
                 t1=args.t1, rtol=args.rtol, atol=args.atol, chunk_size=args.chunk,
-                callback=on_chunk, sink=lambda chunk: append(chunk.records()),
+                threads=args.threads, callback=on_chunk, sink=lambda chunk: append(chunk.records()),
                 checkpoint=(lambda st: folder.save_checkpoint(out, st)) if lead else None,
                 resume=prior,
             )  # fmt: skip
@@ -466,6 +466,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="samples per device and chunk, the unit of progress (default 64); a "
                    "sample's numbers never depend on it, nor on the sample, device or process "
                    "count")  # fmt: skip
+    w.add_argument("--threads", type=_count, default=None,
+                   help="64-lane groups each device runs at once (default: the cores this "
+                   "process may use, shared out among its devices); never changes a number")  # fmt: skip
     w.add_argument("--no-figures", action="store_true", help="write no figures")
     w.add_argument("--resume", action="store_true",
                    help="continue the unfinished sweep in --out (killed, or stopped by a full "

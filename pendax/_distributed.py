@@ -2,9 +2,10 @@ r"""Running one function over many samples on several devices and processes.
 
 A batch is split into chunks; each chunk is split evenly over the local devices, and every
 device runs its share through *one* compiled single-device program, `jit(vmap(fn))` over
-exactly `LANES` items, group after group (the last group padded by repetition). Under
-`jax.distributed` the chunks are dealt round-robin to the processes and the results
-all-gathered. The program's width never changes, so a sample's result is bit-for-bit the same
+exactly `LANES` items, in groups (the last group padded by repetition), `host_threads` groups
+at once, each called from a thread of its own (XLA:CPU runs the small operations of one such
+program one after another). Under `jax.distributed` the chunks are dealt round-robin to the
+processes and the results all-gathered. The program's width never changes, so a sample's result is bit-for-bit the same
 whatever the sample count, the chunk size, the device count or the process it ran on.
 
 Why one width: XLA compiles a `vmap` of another width apart, and its CPU code for the O(n)
@@ -17,8 +18,11 @@ not depend on its lane (tested with the samples rotated); at 8 lanes they did (1
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
+import os
+import threading
 from collections.abc import Callable, Hashable
 from concurrent.futures import ThreadPoolExecutor
 
@@ -28,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.experimental import multihost_utils
 
-__all__ = ["LANES", "device_map", "process_chunks", "gather_chunks", "chunk_fill",
+__all__ = ["LANES", "device_map", "host_threads", "process_chunks", "gather_chunks", "chunk_fill",
            "chunk_indices", "sweep_plan"]  # fmt: skip
 
 LANES = 64
@@ -63,52 +67,107 @@ def _vmapped(fn: Callable) -> Callable:
     return eqx.filter_jit(jax.vmap(fn, in_axes=(None, 0)))
 
 
-def _groups(run: Callable, shared, part):
-    """`run` over `part` in groups of exactly `LANES` items (the last padded by repeating its
-    last item), concatenated and trimmed to `part`'s length."""
-    size = jax.tree_util.tree_leaves(part)[0].shape[0]
-    outs = []
-    for g in range(0, size, LANES):
-        idx = chunk_indices(g // LANES, LANES, size)
-        outs.append(run(shared, jax.tree_util.tree_map(lambda x, idx=idx: x[idx], part)))
-    return jax.tree_util.tree_map(lambda *x: jnp.concatenate(x)[:size], *outs)
+def host_threads(devices: int) -> int:
+    """Programs a sweep keeps running at once on each of `devices` local devices: the cores
+    this process may use, shared out among the devices (at least one each).
+
+    XLA:CPU runs the operations of one program one after another (a 64-lane Rodas5P step is
+    some 1,200 small ones), and programs called from different threads at the same time: two
+    64-lane groups from two threads took 0.44-0.45 s against 0.70-0.96 s one after the other
+    (case i, 25 s, 2 cores), with the same numbers bit for bit."""
+    if hasattr(os, "sched_getaffinity"):
+        cores = len(os.sched_getaffinity(0))
+    else:  # pragma: no cover (macOS, Windows)
+        cores = os.cpu_count() or 1
+    return max(1, cores // max(1, devices))
 
 
-def device_map(fn: Callable, devices: tuple) -> Callable:
+_LEADERS: dict = {}
+_LEADERS_LOCK = threading.Lock()
+
+
+def _signature(tree) -> tuple:
+    """What `eqx.filter_jit` compiles a call of `tree` for: its structure, its arrays' shapes
+    and dtypes and its other leaves."""
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    return treedef, tuple((x.shape, x.dtype) if eqx.is_array(x) else x for x in leaves)
+
+
+def _hashable(key):
+    try:
+        hash(key)
+    except TypeError:
+        return None
+    return key
+
+
+@contextlib.contextmanager
+def _compiled_once(key):
+    """The first call for `key` runs alone (it compiles the program); later ones, from any
+    thread, wait until it has ended. A key that cannot be hashed is not waited for."""
+    if _hashable(key) is None:
+        yield
+        return
+    with _LEADERS_LOCK:
+        done = _LEADERS.get(key)
+        leader = done is None
+        if leader:
+            done = _LEADERS[key] = threading.Event()
+    if not leader:
+        done.wait()
+        yield
+        return
+    try:
+        yield
+    finally:
+        done.set()
+
+
+def device_map(fn: Callable, devices: tuple, threads: int | None = None) -> Callable:
     """`run(shared, batch)`: `fn(shared, item)` for every item of `batch` (a pytree with a
     leading axis, a multiple of `len(devices)`).
 
     Every device runs the *same* single-device program — `jit(vmap(fn))` over `LANES` items —
-    over its equal share of the batch, group after group, dispatched from one thread per
-    device so that the devices run concurrently: an item's result is bit-for-bit what one
-    device gives, whatever the batch. (A `shard_map` over the devices is an SPMD program that
-    XLA compiles and fuses apart; its round-off, amplified by adaptive step control, changed
-    step counts and numbers at 1e-3 relative.) `fn` must be hashable: the compiled program is
-    cached on it.
+    over its equal share of the batch in groups of `LANES` items (the last padded by
+    repeating its last item), `threads` groups at a time on each device (default
+    `host_threads`), each called from a thread of its own: an item's result is bit-for-bit
+    what one device gives, whatever the batch, the devices or the threads. (A `shard_map` over
+    the devices is an SPMD program that XLA compiles and fuses apart; its round-off, amplified
+    by adaptive step control, changed step counts and numbers at 1e-3 relative.) Calls of
+    `run` from several threads share each device's `threads` slots; the first group of a
+    program (a new signature of `shared`) runs alone, so that it compiles once. `fn` must be hashable: the compiled
+    program is cached on it.
     """
     assert isinstance(fn, Hashable)
     run = _vmapped(fn)
     devices = tuple(devices)
+    threads = host_threads(len(devices)) if threads is None else threads
+    if not isinstance(threads, int) or isinstance(threads, bool) or threads < 1:
+        raise ValueError(f"threads: must be a positive integer or None, got {threads!r}.")
+    slots = [threading.BoundedSemaphore(threads) for _ in devices]
+    pool = ThreadPoolExecutor(len(devices) * threads, thread_name_prefix="pendax-lanes")
+
+    def group(i, shared, part, g):
+        items = jax.tree_util.tree_map(lambda x: x[chunk_indices(g, LANES, x.shape[0])], part)
+        with _compiled_once((fn, devices[i], _signature((shared, items)))), slots[i]:
+            return jax.block_until_ready(run(shared, items))
 
     def call(shared, batch):
         size = jax.tree_util.tree_leaves(batch)[0].shape[0]
         per = size // len(devices)
-        parts = [
-            jax.tree_util.tree_map(lambda x, i=i: x[i * per : (i + 1) * per], batch)
-            for i in range(len(devices))
+        futures = []
+        for i, dev in enumerate(devices):
+            put = lambda x, dev=dev: jax.device_put(x, dev) if eqx.is_array(x) else x
+            part = jax.tree_util.tree_map(lambda x, i=i: x[i * per : (i + 1) * per], batch)
+            part, on = jax.tree_util.tree_map(put, (part, shared))
+            groups = range(math.ceil(per / LANES))
+            futures.append([pool.submit(group, i, on, part, g) for g in groups])
+        outs = [
+            jax.tree_util.tree_map(lambda *x: jnp.concatenate(x)[:per], *[f.result() for f in fs])
+            for fs in futures
         ]
-
-        def on(i):
-            put = lambda x: jax.device_put(x, devices[i]) if eqx.is_array(x) else x
-            out = _groups(run, jax.tree_util.tree_map(put, shared),
-                          jax.tree_util.tree_map(put, parts[i]))  # fmt: skip
-            return jax.block_until_ready(out)
-
         if len(devices) == 1:
-            return on(0)
-
-        with ThreadPoolExecutor(len(devices)) as pool:
-            outs = list(pool.map(on, range(len(devices))))
+            return outs[0]
         return jax.tree_util.tree_map(lambda *x: np.concatenate([np.asarray(a) for a in x]), *outs)
 
     return call

@@ -47,6 +47,7 @@ import dataclasses
 import math
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 
 import diffrax
 import equinox as eqx
@@ -70,6 +71,7 @@ from ._distributed import (
     chunk_indices,
     device_map,
     gather_chunks,
+    host_threads,
     process_chunks,
     sweep_plan,
 )
@@ -226,6 +228,7 @@ def sweep_pendulums(
     checkpoint: Callable[[SweepStats], None] | None = None,
     resume: SweepStats | None = None,
     envelope_points: int = ENVELOPE_POINTS,
+    threads: int | None = None,
 ) -> SweepResult | SweepStats:
     """Simulate the batch `actuals` (a `Pendulum` whose arrays have a leading sample axis)
     against the nominal system; the engine behind `sweep`.
@@ -235,7 +238,10 @@ def sweep_pendulums(
     `pendax._distributed.LANES` lanes (`pendax._distributed.device_map`), so a sample's draws,
     flags, step counts and numbers are bit-for-bit the same whatever the sample count, the chunk
     size, the device count and the process count; the result's `lanes` records the program's
-    width. `chunk_size` is the unit of progress and streaming only. A sweep smaller than
+    width. Each device runs `threads` groups at once (default
+    `pendax._distributed.host_threads`: the usable cores shared out among the devices), and
+    the next chunks are computed while one is handed over; neither changes a number.
+    `chunk_size` is the unit of progress and streaming only. A sweep smaller than
     `chunk_size` × devices uses only as many devices as it fills. Under `jax.distributed` each
     process runs every `process_count`-th chunk, and each round of
     chunks is all-gathered. Failures (`throw=False` per sample) are counted and reported with
@@ -274,7 +280,7 @@ def sweep_pendulums(
                 nominal_rtol=nominal_rtol, nominal_atol=nominal_atol, chunk_size=chunk_size,
                 max_steps=max_steps, devices=devices, progress=progress, callback=callback,
                 sink=sink, checkpoint=checkpoint, resume=resume,
-                envelope_points=envelope_points)  # fmt: skip
+                envelope_points=envelope_points, threads=threads)  # fmt: skip
 
 
 def _run(p, controller, smc, theta0, samples, draw, sink=None, checkpoint=None, resume=None,
@@ -347,7 +353,7 @@ def _sweep(
     rtol: float = 1e-7, atol: float = 1e-14, nominal_rtol: float = 1e-10,
     nominal_atol: float = 1e-12, chunk_size: int | None = None, max_steps: int = 20_000,
     devices: list | None = None, progress: bool = False, callback: Callable | None = None,
-    start: int = 0, envelope_points: int = ENVELOPE_POINTS,
+    start: int = 0, envelope_points: int = ENVELOPE_POINTS, threads: int | None = None,
 ) -> tuple[float, int, int, tuple[float, int]]:  # fmt: skip
     """The engine of `sweep` and `sweep_pendulums`: `draw(indices) -> (values, actuals)` gives
     the samples, `sink(SweepChunk)` takes the results of the samples `start`, `start + 1`, ...
@@ -356,6 +362,10 @@ def _sweep(
     time)."""
     if not (isinstance(envelope_points, int | np.integer) and envelope_points >= 2):
         raise ValueError(f"envelope_points: must be an integer >= 2, got {envelope_points!r}.")
+    if threads is not None and (
+        isinstance(threads, bool) or not isinstance(threads, int | np.integer) or threads < 1
+    ):
+        raise ValueError(f"threads: must be a positive integer or None, got {threads!r}.")
     devices = list(jax.local_devices() if devices is None else devices)
     todo = samples - start
     per, nd, n_chunks = sweep_plan(todo, chunk_size, len(devices))
@@ -370,7 +380,8 @@ def _sweep(
     nominal = solve_nominal_dense(p, controller, theta0, t1, nominal_rtol, nominal_atol)
     mine = process_chunks(n_chunks)
     pcount = jax.process_count()
-    run = device_map(_TrackOne(int(max_steps), int(envelope_points)), tuple(devices))
+    depth = host_threads(nd) if threads is None else int(threads)
+    run = device_map(_TrackOne(int(max_steps), int(envelope_points)), tuple(devices), depth)
     tol = tuple(jnp.asarray(x, jnp.float64) for x in (t1, rtol, atol))
     shared = (nominal, tabulate_drive(nominal, p, controller), p, controller, smc, theta_f, tol)
     times = np.linspace(0.0, float(t1), int(envelope_points))
@@ -390,33 +401,44 @@ def _sweep(
     if progress:
         bar = tqdm(total=total, unit="sample", desc="sweep")
     # round r: process q runs chunk r * pcount + q; a process without one in the last round
-    # recomputes the last chunk as its stand-in in the all-gather (it would wait there anyway)
-    for r in range(math.ceil(n_chunks / pcount)):
-        out = compute(mine[r] if r < len(mine) else n_chunks - 1)
-        el = time.perf_counter() - t_start
-        done = sum(sizes[: r + 1])
-        try:
-            got = gather_chunks({k: v[None] for k, v in out.items()}, pcount)  # (pcount, chunk)
-        except Exception as err:  # the all-gather's transport failing: a peer is gone
-            line = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-            raise RuntimeError(
-                f"sweep: another process of the sweep stopped or cannot be reached ({line}); "
-                f"the first {start + r * pcount * chunk} samples are complete. Restart every "
-                "process and resume (pendax sweep --resume)."
-            ) from None
-        for q, c in enumerate(range(r * pcount, min((r + 1) * pcount, n_chunks))):
-            sink(_chunk(c, chunk, todo, start, {k: v[q] for k, v in got.items()}, times))
-        # reported once the sink has its chunk: what the progress counts is written
-        if r < len(mine) and bar is not None:
-            bar.update(sizes[r])
-            bar.set_postfix(samples_per_s=f"{done / el:.2f}")
-        if r < len(mine) and callback is not None:
-            callback(done, total, el)
-        if r == 0:
-            first = (
-                time.perf_counter() - t_start,
-                sum(chunk_fill(c, chunk, todo) for c in range(min(pcount, n_chunks))),
-            )
+    # recomputes the last chunk as its stand-in in the all-gather (it would wait there anyway).
+    # The next rounds' chunks are computed meanwhile, as many in all as each device runs groups
+    # at once (`host_threads`), and taken in order.
+    rounds = math.ceil(n_chunks / pcount)
+    ahead = ThreadPoolExecutor(depth, thread_name_prefix="pendax-chunks")
+    pending = {}
+    try:
+        for r in range(rounds):
+            for q in range(r, min(r + depth, rounds)):
+                if q not in pending:
+                    pending[q] = ahead.submit(compute, mine[q] if q < len(mine) else n_chunks - 1)
+            out = pending.pop(r).result()
+            el = time.perf_counter() - t_start
+            done = sum(sizes[: r + 1])
+            try:
+                got = gather_chunks({k: v[None] for k, v in out.items()}, pcount)  # (pcount, chunk)
+            except Exception as err:  # the all-gather's transport failing: a peer is gone
+                line = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+                raise RuntimeError(
+                    f"sweep: another process of the sweep stopped or cannot be reached ({line}); "
+                    f"the first {start + r * pcount * chunk} samples are complete. Restart every "
+                    "process and resume (pendax sweep --resume)."
+                ) from None
+            for q, c in enumerate(range(r * pcount, min((r + 1) * pcount, n_chunks))):
+                sink(_chunk(c, chunk, todo, start, {k: v[q] for k, v in got.items()}, times))
+            # reported once the sink has its chunk: what the progress counts is written
+            if r < len(mine) and bar is not None:
+                bar.update(sizes[r])
+                bar.set_postfix(samples_per_s=f"{done / el:.2f}")
+            if r < len(mine) and callback is not None:
+                callback(done, total, el)
+            if r == 0:
+                first = (
+                    time.perf_counter() - t_start,
+                    sum(chunk_fill(c, chunk, todo) for c in range(min(pcount, n_chunks))),
+                )
+    finally:
+        ahead.shutdown(wait=False, cancel_futures=True)
     if bar is not None:
         bar.close()
     return time.perf_counter() - t_start, nd, LANES, first

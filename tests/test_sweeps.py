@@ -7,6 +7,7 @@ import os
 import socket
 import subprocess
 import sys
+import threading
 import tracemalloc
 import weakref
 from pathlib import Path
@@ -334,6 +335,53 @@ def test_every_sweep_runs_one_program_width(small, monkeypatch):
         sweep_plan(0, None, 1)
 
 
+def test_groups_run_on_threads_at_once_and_change_no_number(small, monkeypatch):
+    """A device runs `threads` 64-lane groups at once (XLA:CPU runs one program's operations
+    one after another, so this is what puts a sweep on the machine's cores), each program's
+    first group alone (it compiles), and no number depends on it: 3 chunks of 64 at threads
+    1, 2 and 3, bit for bit. A bad `threads` is refused before any compute."""
+    from pendax import _distributed
+    from pendax._distributed import LANES
+
+    case, model = small
+    real = _distributed._vmapped(_sweeps._TrackOne(20_000))
+    lock, events, gate = threading.Lock(), [], {}
+
+    def spy(shared, batch):
+        with lock:
+            events.append("in")
+            first = gate.get("left", 0) > 0
+            gate["left"] = gate.get("left", 0) - first
+        if first:  # the first `threads` calls pass once all of them are inside at the same time
+            gate["barrier"].wait()
+        out = jax.block_until_ready(real(shared, batch))
+        with lock:
+            events.append("out")
+        return out
+
+    monkeypatch.setattr(_distributed, "_vmapped", lambda fn: spy)
+    runs = {1: _run(case, model, 3 * LANES, chunk_size=LANES, threads=1)}
+    assert events == ["in", "out"] * 3  # one after another
+    monkeypatch.setattr(_distributed, "_LEADERS", {})  # as in a fresh process
+    events.clear()
+    runs["first"] = _run(case, model, 3 * LANES, chunk_size=LANES, threads=3)
+    assert events[:2] == ["in", "out"] and events.count("in") == 3  # the first call alone
+    for threads in (2, 3):
+        events.clear()
+        gate.update(barrier=threading.Barrier(threads, timeout=120), left=threads)
+        runs[threads] = _run(case, model, 3 * LANES, chunk_size=LANES, threads=threads)
+        # the barrier let the first `threads` calls through only once all were inside
+        assert events[:threads] == ["in"] * threads and events.count("in") == 3
+    for threads in ("first", 2, 3):
+        for k in ("success", "within_bounds", *KEYS):
+            np.testing.assert_array_equal(runs[threads].stats[k], runs[1].stats[k], err_msg=k)
+        for k in runs[1].series:
+            np.testing.assert_array_equal(runs[threads].series[k], runs[1].series[k], err_msg=k)
+    for bad in (0, -2, True, 1.5):
+        with pytest.raises(ValueError, match="threads"):
+            _run(case, model, 3, threads=bad)
+
+
 def _cli_sweep(out, env, samples=80):
     cmd = [sys.executable, "-m", "pendax._cli", "sweep", "--samples", str(samples), "--seed", "3",
            "--case", "i", "--no-figures", "--quiet", "--out", str(out)]  # fmt: skip
@@ -358,11 +406,13 @@ def test_cli_sweep_does_not_depend_on_the_device_count_in_the_paper_setting(tmp_
     assert a["success"].all() and a["within_bounds"].all()
     for k in a.dtype.names:
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
-    # 8 samples in chunks of 8 (the same program, other calls): their bits in the 80-sample run
+    # 8 samples in chunks of 8 (the same program, other calls) and one group at a time (the
+    # 80-sample run kept `host_threads` at once, 2 on a 2-core machine): their bits in it
     # (with the old per-width programs, 8 against 64 lanes: max |e_a| 9e-5 apart, |ė_a| 1e-3)
     r3 = subprocess.run(
         [sys.executable, "-m", "pendax._cli", "sweep", "--samples", "8", "--chunk", "8", "--seed",
-         "3", "--case", "i", "--no-figures", "--quiet", "--out", str(tmp_path / "eight")],
+         "3", "--case", "i", "--no-figures", "--quiet", "--threads", "1", "--out",
+         str(tmp_path / "eight")],
         capture_output=True, text=True, timeout=900,
     )  # fmt: skip
     assert r3.returncode == 0, r3.stderr[-2000:]
