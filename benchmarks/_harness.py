@@ -368,15 +368,41 @@ def tables_markdown(results: dict[str, list[dict]]) -> str:
     return "\n".join(lines)
 
 
-def regenerate_readme(results: dict[str, list[dict]] | None = None, path: Path = README) -> bool:
-    """Replace the text between the markers with tables of the full-mode results."""
-    results = load_results(quick=False) if results is None else results
+def _replace_between(path: Path, begin: str, end: str, text: str) -> bool:
     if not path.exists():
         return False
     txt = path.read_text()
-    if BEGIN not in txt or END not in txt:
+    if begin not in txt or end not in txt:
         return False
-    head, rest = txt.split(BEGIN, 1)
-    _, tail = rest.split(END, 1)
-    path.write_text(head + BEGIN + "\n" + tables_markdown(results) + "\n" + END + tail)
+    head, rest = txt.split(begin, 1)
+    _, tail = rest.split(end, 1)
+    path.write_text(head + begin + "\n" + text + "\n" + end + tail)
     return True
+
+
+ROOT_README = HERE.parent / "README.md"
+THROUGHPUT = "<!-- BEGIN THROUGHPUT -->", "<!-- END THROUGHPUT -->"
+THROUGHPUT_FIGURE = "pendax sweep, chunk 64 (1 device)"
+
+
+def throughput_line(results: dict[str, list[dict]]) -> str:
+    """The README's sweep throughput, from benchmark `sweep` (`THROUGHPUT_FIGURE`)."""
+    rec = next((r for r in results.get("sweep", []) if r["figure"] == THROUGHPUT_FIGURE), None)
+    if rec is None:
+        return "Throughput: run `python -m benchmarks --only sweep`."
+    m, v = rec["machine"], rec["versions"]
+    return (
+        f"Sweep throughput: {rec['value']:.0f} samples/s, {rec['samples']} samples of case (i) "
+        f"over 25 s in {rec['wall_s']:.1f} s in chunks of 64, the nominal solve included, on one "
+        f"device of {m['cores']} cores (benchmark `sweep`, {rec['date'][:10]}, {v['pendax']}, "
+        f"jaxlib {v['jaxlib']}; [benchmarks](benchmarks/README.md))."
+    )
+
+
+def regenerate_readme(results: dict[str, list[dict]] | None = None, path: Path = README) -> bool:
+    """Replace the text between the markers with tables of the full-mode results (and, for
+    the default `path`, the top-level README's throughput line with `throughput_line`)."""
+    results = load_results(quick=False) if results is None else results
+    if path == README:
+        _replace_between(ROOT_README, *THROUGHPUT, throughput_line(results))
+    return _replace_between(path, BEGIN, END, tables_markdown(results))

@@ -1,6 +1,7 @@
-"""Sweep throughput (samples/s) of `pendax.sweep` for chunk sizes 64 … 1024 and 1–2 devices,
-against a SciPy BDF loop over the same uncertain problem (the coupled 40-state solve of
-`baselines.scipy_baselines.solve_uncertain`, one sample after another).
+"""Sweep throughput (samples/s) of `pendax.sweep` for chunk sizes 64 … 1024, 1–2 devices and
+one or `host_threads` groups at once, against a SciPy BDF loop over the same uncertain problem
+(the coupled 40-state solve of `baselines.scipy_baselines.solve_uncertain`, one sample after
+another).
 
 pendax solves the nominal system once and integrates each sample's 20-state tracking error
 (`pendax/_sweeps.py`) through the one 64-lane program (`pendax._distributed.LANES`; a chunk
@@ -175,8 +176,11 @@ def run(quick: bool) -> list[dict]:
     model = px.paper_uncertainty()
     recs = []
     rates = {}
+    pr = _program_rates(px, case, model, 2 if quick else 5)  # first: its first calls compile
+    # several chunks (or groups) a sweep, so that the next one runs while one is handed over
+    sizes = {c: max(c, 128 if quick else 256) for c in chunks}
     for c in chunks:
-        samples = c
+        samples = sizes[c]
         rate, wall, s = _pendax_rate(px, case, model, c, samples, t1)
         rates[c] = rate
         ok = s["succeeded"] == s["samples"] and s["within_bounds_fraction"] == 1.0
@@ -184,8 +188,21 @@ def run(quick: bool) -> list[dict]:
                            details=f"{samples} samples in {wall:.1f} s (the nominal solve included), "
                                    f"all within Eq. (45): {ok}",
                            samples=samples, wall_s=wall, all_ok=ok))  # fmt: skip
-    # the per-sample program alone, against diffrax's SaveAt route, in this process
-    pr = _program_rates(px, case, model, 2 if quick else 5)
+    # the same sweep with one group at a time on the device (the route before host_threads)
+    from pendax._distributed import host_threads
+
+    c0, threads = chunks[0], host_threads(1)
+    one, many = [], []
+    for _ in range(1 if quick else 3):  # alternating, best of each
+        one.append(_pendax_rate(px, case, model, c0, sizes[c0], t1, threads=1)[0])
+        many.append(_pendax_rate(px, case, model, c0, sizes[c0], t1)[0])
+    recs.append(record(NAME, f"pendax sweep, chunk {c0}, host_threads groups at once",
+                       max(many), "samples/s", baseline="one group at a time (threads=1)",
+                       baseline_value=max(one), ratio=max(many) / max(one), quick=quick,
+                       details=f"{sizes[c0]} samples; host_threads = {threads} here; alternating runs, "
+                               "best of each; the same numbers bit for bit (tests/test_sweeps.py)"))  # fmt: skip
+    # the per-sample program alone, against diffrax's SaveAt route, in this process (timed
+    # first, above, so that its first calls include the compiles)
     new, old = pr["rates"]["recording"], pr["rates"]["saveat"]
     recs.append(record(NAME, "the 64-lane per-sample program, case (i) over 25 s (Recording)", new,
                        "samples/s", baseline="the same program through diffrax SaveAt(steps, ts)",
@@ -218,8 +235,7 @@ def run(quick: bool) -> list[dict]:
                                "and grid time (Laguerre's iteration on the pivots of M - λI); "
                                f"median of interleaved runs; largest relative difference {diff:.1e}"))  # fmt: skip
     # what the envelopes over time cost: the same sweep with a grid of 2 points (t = 0, t1)
-    c0 = chunks[0]
-    rate2, wall2, _ = _pendax_rate(px, case, model, c0, c0, t1, envelope_points=2)
+    rate2, wall2, _ = _pendax_rate(px, case, model, c0, sizes[c0], t1, envelope_points=2)
     recs.append(record(NAME, f"pendax sweep, chunk {c0}, envelope grid of 2 points (not 201)", rate2,
                        "samples/s", baseline=f"chunk {c0}, 201 points (the default)",
                        baseline_value=rates[c0], ratio=rate2 / rates[c0], quick=quick,

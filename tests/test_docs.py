@@ -83,6 +83,16 @@ def test_benchmark_tables_in_the_readme_are_the_results_files():
     )
 
 
+def test_the_readmes_throughput_is_the_sweep_benchmarks():
+    """The top-level README's sweep throughput is benchmark `sweep`'s figure, as written by
+    `python -m benchmarks` (its date, commit, machine and jaxlib with it)."""
+    text = (ROOT / "README.md").read_text()
+    region = text.split(H.THROUGHPUT[0], 1)[1].split(H.THROUGHPUT[1], 1)[0].strip()
+    results = H.load_results(quick=False)
+    assert region == H.throughput_line(results)
+    assert any(r["figure"] == H.THROUGHPUT_FIGURE for r in results["sweep"]), region
+
+
 def test_a_figure_quoted_in_prose_comes_from_the_results_with_its_date_and_commit():
     results = H.load_results(quick=False)
     rec = results["nominal"][0]
