@@ -5,8 +5,9 @@ device runs its share through *one* compiled single-device program, `jit(vmap(fn
 exactly `LANES` items, in groups (the last group padded by repetition), `host_threads` groups
 at once, each called from a thread of its own (XLA:CPU runs the small operations of one such
 program one after another). Under `jax.distributed` the chunks are dealt round-robin to the
-processes and the results all-gathered. The program's width never changes, so a sample's result is bit-for-bit the same
-whatever the sample count, the chunk size, the device count or the process it ran on.
+processes and the results all-gathered. The program's width never changes, so a sample's
+result is bit-for-bit the same whatever the sample count, the chunk size, the device count or
+the process it ran on.
 
 Why one width: XLA compiles a `vmap` of another width apart, and its CPU code for the O(n)
 dynamics differs between widths (measured 7e-15 in $\ddot\theta$ between 8 and 64 lanes);
@@ -32,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.experimental import multihost_utils
 
-__all__ = ["LANES", "device_map", "host_threads", "process_chunks", "gather_chunks", "chunk_fill",
+__all__ = ["LANES", "device_map", "host_threads", "resolve_threads", "process_chunks", "gather_chunks", "chunk_fill",
            "chunk_indices", "sweep_plan"]  # fmt: skip
 
 LANES = 64
@@ -82,6 +83,15 @@ def host_threads(devices: int) -> int:
     return max(1, cores // max(1, devices))
 
 
+def resolve_threads(threads, devices: int) -> int:
+    """`threads` checked (a positive integer), or `host_threads(devices)` for None."""
+    if threads is None:
+        return host_threads(devices)
+    if isinstance(threads, bool) or not isinstance(threads, int | np.integer) or threads < 1:
+        raise ValueError(f"threads: must be a positive integer or None, got {threads!r}.")
+    return int(threads)
+
+
 _LEADERS: dict = {}
 _LEADERS_LOCK = threading.Lock()
 
@@ -93,19 +103,13 @@ def _signature(tree) -> tuple:
     return treedef, tuple((x.shape, x.dtype) if eqx.is_array(x) else x for x in leaves)
 
 
-def _hashable(key):
-    try:
-        hash(key)
-    except TypeError:
-        return None
-    return key
-
-
 @contextlib.contextmanager
 def _compiled_once(key):
     """The first call for `key` runs alone (it compiles the program); later ones, from any
     thread, wait until it has ended. A key that cannot be hashed is not waited for."""
-    if _hashable(key) is None:
+    try:
+        hash(key)
+    except TypeError:
         yield
         return
     with _LEADERS_LOCK:
@@ -135,15 +139,13 @@ def device_map(fn: Callable, devices: tuple, threads: int | None = None) -> Call
     the devices is an SPMD program that XLA compiles and fuses apart; its round-off, amplified
     by adaptive step control, changed step counts and numbers at 1e-3 relative.) Calls of
     `run` from several threads share each device's `threads` slots; the first group of a
-    program (a new signature of `shared`) runs alone, so that it compiles once. `fn` must be hashable: the compiled
-    program is cached on it.
+    program (a new signature of `shared`) runs alone, so that it compiles once. `fn` must be
+    hashable: the compiled program is cached on it.
     """
     assert isinstance(fn, Hashable)
     run = _vmapped(fn)
     devices = tuple(devices)
-    threads = host_threads(len(devices)) if threads is None else threads
-    if not isinstance(threads, int) or isinstance(threads, bool) or threads < 1:
-        raise ValueError(f"threads: must be a positive integer or None, got {threads!r}.")
+    threads = resolve_threads(threads, len(devices))
     slots = [threading.BoundedSemaphore(threads) for _ in devices]
     pool = ThreadPoolExecutor(len(devices) * threads, thread_name_prefix="pendax-lanes")
 

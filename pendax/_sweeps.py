@@ -71,8 +71,8 @@ from ._distributed import (
     chunk_indices,
     device_map,
     gather_chunks,
-    host_threads,
     process_chunks,
+    resolve_threads,
     sweep_plan,
 )
 from ._nominal_drive import tabulate_drive
@@ -362,13 +362,10 @@ def _sweep(
     time)."""
     if not (isinstance(envelope_points, int | np.integer) and envelope_points >= 2):
         raise ValueError(f"envelope_points: must be an integer >= 2, got {envelope_points!r}.")
-    if threads is not None and (
-        isinstance(threads, bool) or not isinstance(threads, int | np.integer) or threads < 1
-    ):
-        raise ValueError(f"threads: must be a positive integer or None, got {threads!r}.")
     devices = list(jax.local_devices() if devices is None else devices)
     todo = samples - start
     per, nd, n_chunks = sweep_plan(todo, chunk_size, len(devices))
+    depth = resolve_threads(threads, nd)
     _check_tolerances(rtol, atol, t1)
     devices = devices[:nd]
     chunk = per * nd
@@ -380,7 +377,6 @@ def _sweep(
     nominal = solve_nominal_dense(p, controller, theta0, t1, nominal_rtol, nominal_atol)
     mine = process_chunks(n_chunks)
     pcount = jax.process_count()
-    depth = host_threads(nd) if threads is None else int(threads)
     run = device_map(_TrackOne(int(max_steps), int(envelope_points)), tuple(devices), depth)
     tol = tuple(jnp.asarray(x, jnp.float64) for x in (t1, rtol, atol))
     shared = (nominal, tabulate_drive(nominal, p, controller), p, controller, smc, theta_f, tol)
