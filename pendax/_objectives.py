@@ -373,11 +373,16 @@ def problem_controllers(gains, problem: TuningProblem):
 
 
 def _nominal_run(gains, problem: TuningProblem, ctrl) -> tuple[Trajectory, diffrax.Solution]:
-    """The nominal closed loop with its integrals, and (uncertain) its dense output."""
+    """The nominal closed loop with its integrals, and (uncertain) its dense output.
+
+    The solve saves the state on the grid and `observe` runs on the saved states after it,
+    `vmap`ped: inside diffrax's save loop a reverse pass differentiated the controller once
+    more in every step's checkpointed save loop, a quarter of the first `jit(value_and_grad)`
+    (docs/tuning.md)."""
     z = jnp.zeros(problem.p.n)
     loop = NominalLoop(problem.p, ctrl, integrals=True)
     saveat = diffrax.SaveAt(
-        subs=[diffrax.SubSaveAt(ts=problem.ts, fn=loop.observe), diffrax.SubSaveAt(t1=True)],
+        subs=[diffrax.SubSaveAt(ts=problem.ts), diffrax.SubSaveAt(t1=True)],
         dense=problem.uncertain,
     )
     sol = solve_loop(
@@ -386,7 +391,8 @@ def _nominal_run(gains, problem: TuningProblem, ctrl) -> tuple[Trajectory, diffr
         adjoint=_adjoint(problem), approach_limit=problem.approach_limit,
         step_levels=problem.step_levels,
     )  # fmt: skip
-    obs, (state_T, I) = sol.ys[0], sol.ys[1]
+    obs = jax.vmap(loop.observe, in_axes=(0, 0, None))(problem.ts, sol.ys[0], None)
+    state_T, I = sol.ys[1]
     r = obs["norm_A"] ** 2 / (2 * gains["a2"] * obs["V"])
     traj = Trajectory(
         problem.ts, obs["theta"], obs["thetadot"], obs["Q_c"], obs["V"], r, None, None, None,
