@@ -373,18 +373,12 @@ def problem_controllers(gains, problem: TuningProblem):
 
 
 def _nominal_run(gains, problem: TuningProblem, ctrl) -> tuple[Trajectory, diffrax.Solution]:
-    """The nominal closed loop with its integrals, and (uncertain) its dense output.
-
-    The solve saves the state on the grid and `observe` runs on the saved states after it,
-    `vmap`ped: inside diffrax's save loop a reverse pass differentiated the controller once
-    more in every step's checkpointed save loop, a quarter of the first `jit(value_and_grad)`
-    (docs/tuning.md)."""
+    """The nominal closed loop with its integrals, and (uncertain) its dense output; `observe`
+    runs on the saved grid after the solve, not in its save loop (docs/tuning.md)."""
     z = jnp.zeros(problem.p.n)
     loop = NominalLoop(problem.p, ctrl, integrals=True)
-    saveat = diffrax.SaveAt(
-        subs=[diffrax.SubSaveAt(ts=problem.ts), diffrax.SubSaveAt(t1=True)],
-        dense=problem.uncertain,
-    )
+    saveat = diffrax.SaveAt(subs=[diffrax.SubSaveAt(ts=problem.ts), diffrax.SubSaveAt(t1=True)],
+                            dense=problem.uncertain)  # fmt: skip
     sol = solve_loop(
         loop, ((problem.theta0, z), jnp.zeros(2)), problem.t1, saveat=saveat, rtol=problem.rtol,
         atol=problem.atol, dt0=problem.dt0, max_steps=problem.max_steps,
