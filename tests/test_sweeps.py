@@ -227,14 +227,16 @@ def test_streamed_chunks_equal_the_in_memory_results(small):
 
 
 def test_streamed_sweep_keeps_nothing_per_sample(small):
-    """With a sink, memory is bounded by the chunk: no chunk outlives its sink call, and 8x the
-    samples (2048 vs 256, chunks of 64) peak at the same Python-side memory (tracemalloc, NumPy
+    """With a sink, memory is bounded by the chunk: no chunk outlives its sink call, and 16x the
+    samples (4096 vs 256, chunks of 64) peak at the same Python-side memory (tracemalloc, NumPy
     arrays included; cyclic garbage collected at every chunk), where keeping the per-sample
-    results costs >= 82 B a sample (the in-memory path: ~200 B, 0.36 MB more at 2048)."""
+    results costs >= 82 B a sample (the in-memory path: ~200 B). Each size runs twice and its
+    lower peak counts: with the chunks computed ahead on threads, a peak holds one more chunk or
+    not by timing (one sweep's peak moved by 65 kB between runs, about 0.2 of the bound)."""
     case, model = small
     kw = dict(chunk_size=64, t1=0.05)
     _run(case, model, 64, **kw)  # compiles
-    refs, peak = [], {}
+    refs, peak = [], {256: [], 4096: []}
 
     def sink(chunk):
         gc.collect()  # fast: the heap before the sweep is frozen
@@ -244,16 +246,17 @@ def test_streamed_sweep_keeps_nothing_per_sample(small):
     gc.collect()
     gc.freeze()
     try:
-        for n in (256, 2048):
+        for n in (256, 4096, 256, 4096):
             tracemalloc.start()
             st = _run(case, model, n, sink=sink, **kw)
-            peak[n] = tracemalloc.get_traced_memory()[1]
+            peak[n].append(tracemalloc.get_traced_memory()[1])
             tracemalloc.stop()
             assert st.samples == st.succeeded == n
             refs.clear()
     finally:
         gc.unfreeze()
-    assert peak[2048] - peak[256] < 0.25 * 82 * (2048 - 256), peak
+    low = {n: min(v) for n, v in peak.items()}
+    assert low[4096] - low[256] < 0.25 * 82 * (4096 - 256), peak
 
 
 def _worker(out, *extra, env=None):
