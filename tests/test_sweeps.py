@@ -232,7 +232,8 @@ def test_streamed_sweep_keeps_nothing_per_sample(small):
     arrays included; cyclic garbage collected at every chunk), where keeping the per-sample
     results costs >= 82 B a sample (the in-memory path: ~200 B). Each size runs twice and its
     lower peak counts: with the chunks computed ahead on threads, a peak holds one more chunk or
-    not by timing (one sweep's peak moved by 65 kB between runs, about 0.2 of the bound)."""
+    not by timing (one 256-sample sweep's peak moved by 65 kB between runs, more than the 37 kB
+    that 256 vs 2048 allowed; 4096 allows 79 kB, measured 5-13 kB apart)."""
     case, model = small
     kw = dict(chunk_size=64, t1=0.05)
     _run(case, model, 64, **kw)  # compiles
