@@ -6,9 +6,10 @@ A new process compiles every closed-loop solve afresh (case (i): ~9 s, against a
 
 - XLA's compiled programs are kept on disk (JAX's persistent cache), and a later process with
   the same program loads them instead of compiling;
-- the solves of `simulate` and `simulate_uncertain` are also kept traced and lowered, as
-  serialized `jax.export` programs in `programs/` inside the cache folder (`cached_program`),
-  so a later process skips tracing and lowering too.
+- the solves of `simulate` and `simulate_uncertain`, and the tuner's value-and-gradient
+  (`value_and_grad`), are also kept traced and lowered, as serialized `jax.export` programs in
+  `programs/` inside the cache folder (`cached_program`), so a later process skips tracing and
+  lowering too.
 
 A program is keyed by everything that makes it: the function, the structure, shapes and
 dtypes of its arguments, every static (non-array) part of them described by value (functions
@@ -41,6 +42,7 @@ from typing import Any
 
 import equinox as eqx
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 try:  # where `eqx.error_if` reads its mode (`EQX_ON_ERROR`) at trace time
@@ -289,4 +291,11 @@ def cached_program(fun: Callable, *args, cache: bool = True):
                 return _uncached(fun, args)
             _COUNTS["exported"] += 1
         call = _CALLS[key] = jax.jit(exported.call)
-    return call(*leaves)
+    return call(*map(_committed, leaves))
+
+
+def _committed(x):
+    """`x` committed to its device: `jax.jit` of an exported call compiles apart for committed
+    and uncommitted arguments (the tuner's first call and its later ones: 25 s each)."""
+    x = jnp.asarray(x)
+    return jax.device_put(x, next(iter(x.devices())))

@@ -53,6 +53,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
+from ._cache import cached_program
 from ._closed_loop import ERROR_DT0, NominalLoop, TrackingErrorLoop, solve_loop
 from ._control import DEFAULT_DELTA, LyapunovController
 from ._equilibrium import static_equilibrium
@@ -284,29 +285,18 @@ def make_problem(
         delta = DEFAULT_DELTA if controller is None else controller.delta
     f64 = lambda x: jnp.asarray(x, jnp.float64)  # traced: a new t1 or tolerance, no recompile
     return TuningProblem(
-        p=p,
-        p_actual=p_actual,
-        theta0=theta0,
-        theta_f=theta_f,
-        ts=jnp.linspace(0.0, t1, n_save),
-        delta=jnp.asarray(delta, jnp.float64),
-        t1=f64(t1),
-        rtol=f64(TUNE_RTOL if rtol is None else rtol),
+        p=p, p_actual=p_actual, theta0=theta0, theta_f=theta_f, ts=jnp.linspace(0.0, t1, n_save),
+        delta=f64(delta), t1=f64(t1), rtol=f64(TUNE_RTOL if rtol is None else rtol),
         atol=f64(TUNE_ATOL if atol is None else atol),
         error_rtol=f64(TUNE_ERROR_RTOL if error_rtol is None else error_rtol),
         error_atol=f64(TUNE_ERROR_ATOL if error_atol is None else error_atol),
         dt0=f64(1e-4 if dt0 is None else dt0),
         approach_limit=f64(TUNE_APPROACH_LIMIT if approach_limit is None else approach_limit),
-        uncertain=bool(uncertain),
-        batched=batched,
-        max_steps=int(max_steps),
-        mode=mode,
-        kappa_peak=float(kappa_peak),
-        kappa_singular=float(kappa_singular),
-        checkpoints=_checkpoints(checkpoints, batched, max_steps),
-        controller=controller,
+        uncertain=bool(uncertain), batched=batched, max_steps=int(max_steps), mode=mode,
+        kappa_peak=float(kappa_peak), kappa_singular=float(kappa_singular),
+        checkpoints=_checkpoints(checkpoints, batched, max_steps), controller=controller,
         step_levels=step_levels,
-    )
+    )  # fmt: skip
 
 
 def start_gains(problem: TuningProblem) -> dict[str, float]:
@@ -528,11 +518,17 @@ def _objective(z, problem, gain_map, weights, scales, extra, replay=None):
 
 
 _value_jit = eqx.filter_jit(functools.partial(_objective, replay=False))  # not differentiated
-_vg_reverse_jit = eqx.filter_jit(jax.value_and_grad(_objective, has_aux=True))
 
 
-@eqx.filter_jit
-def _vg_forward_jit(zt, zfix, problem, gain_map, weights, scales, extra):
+def _vg_reverse(z, problem, gain_map, weights, scales, extra):
+    """`((value, aux), grad)` of `_objective` by reverse mode (`jax.value_and_grad`)."""
+    vg = jax.value_and_grad(_objective, has_aux=True)
+    return vg(z, problem, gain_map, weights, scales, extra)
+
+
+def _vg_forward(zt, zfix, problem, gain_map, weights, scales, extra):
+    """`((value, aux), grad)` of `_objective` by forward mode (`jax.jacfwd`) in the gains `zt`."""
+
     def f(zt_):
         v, aux = _objective({**zfix, **zt_}, problem, gain_map, weights, scales, extra)
         return v, (v, aux)
@@ -585,16 +581,18 @@ def value_and_grad(
 
     `problem.mode == "reverse"`: `jax.value_and_grad` with `RecursiveCheckpointAdjoint`;
     `grad` has every coordinate. `"forward"`: `jax.jacfwd` with `diffrax.ForwardMode`, one
-    tangent per name in `names` (default: all); `grad` has only those."""
+    tangent per name in `names` (default: all); `grad` has only those. With the program cache
+    on (`enable_compilation_cache`, `pendax`) later processes load it traced (no user N)."""
     gain_map = gain_map or GainMap()
     w, sc = _full_weights(problem, weights, scales)
+    cache, args = getattr(problem.controller, "N", None) is None, (problem, gain_map, w, sc, extra)
     if problem.mode == "reverse":
-        return lambda z: _vg_reverse_jit(z, problem, gain_map, w, sc, extra)
+        return lambda z: cached_program(_vg_reverse, z, *args, cache=cache)
     names = tuple(names or GAIN_NAMES)
 
     def vg(z):
         zt = {k: z[k] for k in names}
         zfix = {k: v for k, v in z.items() if k not in names}
-        return _vg_forward_jit(zt, zfix, problem, gain_map, w, sc, extra)
+        return cached_program(_vg_forward, zt, zfix, *args, cache=cache)
 
     return vg

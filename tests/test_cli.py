@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import pendax as px
+from pendax import _cache
 from pendax._cli import _sweep_specs, build_parser, main
 from pendax._outputs import MANIFEST, prepare_folder, stream_records
 from pendax._sweeps import SweepChunk
@@ -350,12 +351,23 @@ def test_pendax_tune_with_its_defaults_lowers_the_objective_at_every_iteration(t
     """The README's tuning example, as a user runs it: `pendax tune --steps 5` (effort over
     3 s, case (i), Adam, the tuner's rtol 1e-9 and approach limit), through the A = 0
     hand-over at t* = 0.65 s.
-    Issue 21: no iteration may raise the objective by more than 0.1 %."""
+    Issue 21: no iteration may raise the objective by more than 0.1 %. A later run (a new
+    process: this one's loaded programs forgotten) loads the value-and-gradient program that
+    the first one kept in the cache, traced, and takes the same iterations bit for bit."""
     out = tmp_path / "tune"
     assert main(["tune", "--steps", "5", "--quiet", "--out", str(out)]) == 0
-    J = [h["objective"] for h in json.loads((out / "history.json").read_text())]
+    history = json.loads((out / "history.json").read_text())
+    J = [h["objective"] for h in history]
     assert len(J) == 6
     assert all(b <= a * (1 + 1e-3) for a, b in zip(J, J[1:], strict=False)), J
     assert J[-1] < J[0]
     # the README prints (2026-12-24): 2 -> 1.88815 -> 1.78431 -> 1.68835 -> 1.60006 -> 1.51918
     np.testing.assert_allclose(J, [2.0, 1.88815, 1.78431, 1.68835, 1.60006, 1.51918], rtol=1e-4)
+    _cache._CALLS.clear()
+    before = _cache.program_counts()
+    assert main(["tune", "--steps", "1", "--quiet", "--out", str(tmp_path / "again")]) == 0
+    counts = {k: v - before[k] for k, v in _cache.program_counts().items()}
+    assert counts["loaded"] >= 1 and counts["exported"] == 0, counts  # the objective: not traced
+    again = json.loads((tmp_path / "again" / "history.json").read_text())
+    strip = lambda h: {k: v for k, v in h.items() if k != "time_s"}
+    assert [strip(h) for h in again] == [strip(h) for h in history[:2]]
