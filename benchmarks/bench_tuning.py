@@ -4,7 +4,9 @@ and the wall time of one Adam iteration, for the nominal and the uncertain syste
 
 First compilation (issue 25): `jit(value_and_grad)` of the objective `pendax tune` builds by
 default (case (i), effort over T = 3 s), traced, lowered and compiled in a fresh process (no
-compilation cache), in reverse mode and in forward mode with two gains."""
+compilation cache), in reverse mode and in forward mode with two gains, and the same objective
+without any gradient (`jit` of the value alone): the floor under both, what the solve and the
+controller cost to compile before anything is differentiated."""
 
 from __future__ import annotations
 
@@ -22,18 +24,20 @@ NAME = "tuning"
 _FIRST_COMPILE = """
 import json, sys, time
 import pendax as px
-from pendax import _objectives as ob
+from pendax import _cache, _objectives as ob
 mode = sys.argv[1]
-prob = px.make_problem("i", t1=float(sys.argv[2]), mode=mode)
+prob = px.make_problem("i", t1=float(sys.argv[2]), mode="forward" if mode == "forward" else "reverse")
 gm = px.GainMap()
 z = gm.to_z({"a1": 1.0, "a2": 1.0, "a12": 0.5, "k": 10.0, "eps": 1e-4, "beta": 1e5})
 w, sc = ob._full_weights(prob, {"effort": 1.0}, None)
 if mode == "reverse":
-    fn, args = ob._vg_reverse_jit, (z, prob, gm, w, sc, None)
+    fn, args = _cache._plain(ob._vg_reverse), (z, prob, gm, w, sc, None)
+elif mode == "value":  # no gradient: the objective alone
+    fn, args = _cache._plain(ob._objective), (z, prob, gm, w, sc, None)
 else:
     zt = {k: z[k] for k in ("a1", "a12")}
     zf = {k: v for k, v in z.items() if k not in zt}
-    fn, args = ob._vg_forward_jit, (zt, zf, prob, gm, w, sc, None)
+    fn, args = _cache._plain(ob._vg_forward), (zt, zf, prob, gm, w, sc, None)
 t0 = time.perf_counter()
 lowered = fn.lower(*args)
 t1 = time.perf_counter()
@@ -53,8 +57,9 @@ def _fresh_process(script: str, *args) -> dict:
 
 
 def _first_compile(mode: str, t1: float) -> dict:
-    """Trace + lower and XLA compile of the tuning objective's value-and-gradient in a fresh
-    process without any compilation cache."""
+    """Trace + lower and XLA compile of the tuning objective's value-and-gradient (`mode`
+    "reverse" or "forward"), or of its value alone ("value"), in a fresh process without any
+    compilation cache."""
     return _fresh_process(_FIRST_COMPILE, mode, t1)
 
 
@@ -109,11 +114,16 @@ def run(quick: bool) -> list[dict]:
     t1 = 0.5 if quick else 2.0
     recs = []
     t_first = 0.5 if quick else 3.0
+    floor = _first_compile("value", t_first)
+    floor_s = floor["lower_s"] + floor["compile_s"]
+    recs.append(record(NAME, f"first jit of the objective alone (no gradient), case (i), effort over T = {t_first} s", floor_s, "s",
+                       quick=quick, details=f"the floor under the two rows below: fresh process, no compilation cache: trace + lower {floor['lower_s']:.1f} s, XLA compile {floor['compile_s']:.1f} s"))  # fmt: skip
     for mode, what in (("reverse", "reverse mode, all 6 gains"),
                        ("forward", "forward mode, a1 and a12")):  # fmt: skip
         c = _first_compile(mode, t_first)
         total = c["lower_s"] + c["compile_s"]
         recs.append(record(NAME, f"first jit(value_and_grad), case (i), effort over T = {t_first} s, {what}", total, "s",
+                           baseline="the objective alone (no gradient)", baseline_value=floor_s, ratio=floor_s / total,
                            goal="≤ 10 s", goal_met=total <= 10.0, quick=quick, headline=mode == "reverse",
                            details=f"fresh process, no compilation cache: trace + lower {c['lower_s']:.1f} s, XLA compile {c['compile_s']:.1f} s"))  # fmt: skip
     for label, uncertain, weights in (
