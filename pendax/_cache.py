@@ -6,8 +6,9 @@ A new process compiles every closed-loop solve afresh (case (i): ~9 s, against a
 
 - XLA's compiled programs are kept on disk (JAX's persistent cache), and a later process with
   the same program loads them instead of compiling;
-- the solves of `simulate` and `simulate_uncertain`, and the tuner's value-and-gradient
-  (`value_and_grad`), are also kept traced and lowered, as serialized `jax.export` programs in
+- the solves of `simulate` and `simulate_uncertain`, the tuner's value-and-gradient
+  (`value_and_grad`) and a sweep's per-device program (`pendax._distributed.device_map`) are
+  also kept traced and lowered, as serialized `jax.export` programs in
   `programs/` inside the cache folder (`cached_program`), so a later process skips tracing and
   lowering too.
 
@@ -34,6 +35,7 @@ import functools
 import hashlib
 import os
 import sys
+import threading
 import types
 from collections.abc import Callable
 from importlib.metadata import PackageNotFoundError, version
@@ -94,6 +96,7 @@ def enable_compilation_cache(
 _STATE: dict[str, Any] = {"programs": None}
 _CALLS: dict[str, Callable] = {}
 _UNEXPORTABLE: set[str] = set()
+_LOCK = threading.RLock()
 _COUNTS = {"loaded": 0, "exported": 0, "uncached": 0}
 
 #: the modules whose functions and objects a program key may describe by name
@@ -108,6 +111,11 @@ _KEYED_MODULES = (
     "numpy",
     "builtins",
 )
+
+
+def programs_on() -> bool:
+    """Whether the program cache is on in this process (`enable_compilation_cache`)."""
+    return _STATE["programs"] is not None
 
 
 def program_counts() -> dict[str, int]:
@@ -271,27 +279,35 @@ def cached_program(fun: Callable, *args, cache: bool = True):
         key, leaves, treedef, static = _key(fun, args)
     except _Unkeyable:
         return _uncached(fun, args)
-    if key in _UNEXPORTABLE:
-        return _uncached(fun, args)
-    call = _CALLS.get(key)
+    with _LOCK:  # one thread loads or exports a program; the others wait for it
+        call = _CALLS.get(key) or _load_or_export(fun, leaves, treedef, static, folder, key)
     if call is None:
-        path = folder / f"{key}.jaxexport"
-        exported = None
-        if path.exists():
-            try:
-                exported = jax.export.deserialize(bytearray(path.read_bytes()))
-                _COUNTS["loaded"] += 1
-            except Exception:  # a damaged or foreign file: export it again
-                exported = None
-        if exported is None:
-            try:
-                exported = _export(fun, leaves, treedef, static, path)
-            except Exception:  # e.g. a host callback (a progress meter): not cached
-                _UNEXPORTABLE.add(key)
-                return _uncached(fun, args)
-            _COUNTS["exported"] += 1
-        call = _CALLS[key] = jax.jit(exported.call)
+        return _uncached(fun, args)
     return call(*map(_committed, leaves))
+
+
+def _load_or_export(fun, leaves, treedef, static, folder: Path, key: str):
+    """The call of the program `key`, loaded from `folder` or exported into it (None where it
+    cannot be exported)."""
+    if key in _UNEXPORTABLE:
+        return None
+    path = folder / f"{key}.jaxexport"
+    exported = None
+    if path.exists():
+        try:
+            exported = jax.export.deserialize(bytearray(path.read_bytes()))
+            _COUNTS["loaded"] += 1
+        except Exception:  # a damaged or foreign file: export it again
+            exported = None
+    if exported is None:
+        try:
+            exported = _export(fun, leaves, treedef, static, path)
+        except Exception:  # e.g. a host callback (a progress meter): not cached
+            _UNEXPORTABLE.add(key)
+            return None
+        _COUNTS["exported"] += 1
+    call = _CALLS[key] = jax.jit(exported.call)
+    return call
 
 
 def _committed(x):

@@ -19,10 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ._cache import enable_compilation_cache
+from ._cache import enable_compilation_cache, program_counts
 from ._control import GUARDS
 from ._outputs import prepare_folder, run_metadata, stream_records, write_atomic, write_json
-from ._reproduce import run_nominal, run_uncertain
+from ._reproduce import _programs_since, run_nominal, run_uncertain
 from ._uncertainty import UncertaintySpec, check_distinct, parse_uncertainty
 
 SWEEP_UNITS = {
@@ -189,6 +189,7 @@ def _sweep(args) -> int:
     # by the chunk, and a killed sweep resumes from its last chunk
     records = (stream_records(out / "samples.npy", args.samples, out, keep=keep) if lead
                else contextlib.nullcontext(lambda rows: None))  # fmt: skip
+    before = program_counts()
     try:
         with records as append:
             res = px.sweep(
@@ -203,7 +204,8 @@ def _sweep(args) -> int:
     if not lead:
         return 0
     meta = {**run_metadata(SWEEP_UNITS, args.command_line),
-            "resumed_after_sample": keep if args.resume else None}  # fmt: skip
+            "resumed_after_sample": keep if args.resume else None,
+            "program_cache": _programs_since(before)}  # fmt: skip
     summary = {**settings, "chunk": args.chunk, "density_halfwidth": halfwidth,
                "uncertainty_options": [sp.token for sp in specs],
                "rerun": _rerun_command(settings, args.chunk, specs), **res.summary(),

@@ -33,6 +33,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.experimental import multihost_utils
 
+from ._cache import cached_program, programs_on
+
 __all__ = ["LANES", "device_map", "host_threads", "resolve_threads", "process_chunks", "gather_chunks", "chunk_fill",
            "chunk_indices", "sweep_plan"]  # fmt: skip
 
@@ -66,6 +68,12 @@ def sweep_plan(samples: int, chunk_size: int | None, device_count: int) -> tuple
 @functools.lru_cache(maxsize=16)
 def _vmapped(fn: Callable) -> Callable:
     return eqx.filter_jit(jax.vmap(fn, in_axes=(None, 0)))
+
+
+def _lanes(fn: Callable, shared, items):
+    """`fn(shared, item)` for every item of `items`: the per-device program, as the program
+    cache keeps it (`fn` static, described by value)."""
+    return jax.vmap(fn, in_axes=(None, 0))(shared, items)
 
 
 def host_threads(devices: int) -> int:
@@ -152,6 +160,8 @@ def device_map(fn: Callable, devices: tuple, threads: int | None = None) -> Call
     def group(i, shared, part, g):
         items = jax.tree_util.tree_map(lambda x: x[chunk_indices(g, LANES, x.shape[0])], part)
         with _compiled_once((fn, devices[i], _signature((shared, items)))), slots[i]:
+            if programs_on():  # traced once for later processes too
+                return jax.block_until_ready(cached_program(_lanes, fn, shared, items))
             return jax.block_until_ready(run(shared, items))
 
     def call(shared, batch):

@@ -147,6 +147,9 @@ def test_a_killed_cli_sweep_resumes_to_the_uninterrupted_results(tmp_path, unint
     (out / f".{_sweep_folder.CHECKPOINT.lstrip('.')}.tmp999").write_bytes(b"\x78\x01torn")
     _resume(out)
     _assert_same(_results(out), uninterrupted)
+    # the per-device program, kept traced by an earlier run (`_cache.cached_program`), loaded
+    assert _results(out)[1]["meta"]["program_cache"] == {"loaded": 1, "exported": 0,
+                                                         "uncached": 0}  # fmt: skip
     names = sorted(p.name for p in out.iterdir() if not p.name.startswith(".sweep-checkpoint"))
     assert "samples.partial.npy" not in names and _sweep_folder.RESUME not in names
     done = subprocess.run(_sweep_cmd(out, "--resume"), capture_output=True, text=True, timeout=300)
