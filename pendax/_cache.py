@@ -118,10 +118,11 @@ def programs_on() -> bool:
     return _STATE["programs"] is not None
 
 
-def program_counts() -> dict[str, int]:
+def program_counts(since: dict[str, int] | None = None) -> dict[str, int]:
     """This process's program-cache traffic: solves `loaded` from the cache folder, `exported`
-    into it, and `uncached` (cache off, or a program that cannot be keyed or exported)."""
-    return dict(_COUNTS)
+    into it, and `uncached` (cache off, or a program that cannot be keyed or exported); less
+    the counts `since` (an earlier `program_counts()`), if given."""
+    return {k: v - (since or {}).get(k, 0) for k, v in _COUNTS.items()}
 
 
 class _Unkeyable(Exception):

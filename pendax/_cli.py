@@ -22,7 +22,7 @@ import numpy as np
 from ._cache import enable_compilation_cache, program_counts
 from ._control import GUARDS
 from ._outputs import prepare_folder, run_metadata, stream_records, write_atomic, write_json
-from ._reproduce import _programs_since, run_nominal, run_uncertain
+from ._reproduce import run_nominal, run_uncertain
 from ._uncertainty import UncertaintySpec, check_distinct, parse_uncertainty
 
 SWEEP_UNITS = {
@@ -205,7 +205,7 @@ def _sweep(args) -> int:
         return 0
     meta = {**run_metadata(SWEEP_UNITS, args.command_line),
             "resumed_after_sample": keep if args.resume else None,
-            "program_cache": _programs_since(before)}  # fmt: skip
+            "program_cache": program_counts(before)}  # fmt: skip
     summary = {**settings, "chunk": args.chunk, "density_halfwidth": halfwidth,
                "uncertainty_options": [sp.token for sp in specs],
                "rerun": _rerun_command(settings, args.chunk, specs), **res.summary(),

@@ -189,6 +189,13 @@ DEFAULT_DELTA = 1e-15
 """The A = 0 guard `LyapunovController.delta` takes unless told otherwise."""
 
 
+def exportable(controller) -> bool:
+    """Whether programs of `controller` (a `LyapunovController`, or None) may go through the
+    program cache (`pendax._cache.cached_program`): a weight N's SPD check (`eqx.error_if`)
+    would become a NaN there instead of an error."""
+    return getattr(controller, "N", None) is None
+
+
 class LyapunovController(eqx.Module):
     r"""The nominal controller of Sect. 3: enforce $\dot V = -\alpha V$ at minimum cost $Q^{C\,T}NQ^C$.
 

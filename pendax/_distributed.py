@@ -135,7 +135,9 @@ def _compiled_once(key):
         done.set()
 
 
-def device_map(fn: Callable, devices: tuple, threads: int | None = None) -> Callable:
+def device_map(
+    fn: Callable, devices: tuple, threads: int | None = None, *, cache: bool = True
+) -> Callable:
     """`run(shared, batch)`: `fn(shared, item)` for every item of `batch` (a pytree with a
     leading axis, a multiple of `len(devices)`).
 
@@ -148,7 +150,8 @@ def device_map(fn: Callable, devices: tuple, threads: int | None = None) -> Call
     by adaptive step control, changed step counts and numbers at 1e-3 relative.) Calls of
     `run` from several threads share each device's `threads` slots; the first group of a
     program (a new signature of `shared`) runs alone, so that it compiles once. `fn` must be
-    hashable: the compiled program is cached on it.
+    hashable: the compiled program is cached on it. With the program cache on and `cache`, the
+    program goes through it (`pendax._cache.cached_program`), for later processes too.
     """
     assert isinstance(fn, Hashable)
     run = _vmapped(fn)
@@ -160,7 +163,7 @@ def device_map(fn: Callable, devices: tuple, threads: int | None = None) -> Call
     def group(i, shared, part, g):
         items = jax.tree_util.tree_map(lambda x: x[chunk_indices(g, LANES, x.shape[0])], part)
         with _compiled_once((fn, devices[i], _signature((shared, items)))), slots[i]:
-            if programs_on():  # traced once for later processes too
+            if cache and programs_on():
                 return jax.block_until_ready(cached_program(_lanes, fn, shared, items))
             return jax.block_until_ready(run(shared, items))
 

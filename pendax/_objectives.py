@@ -55,7 +55,7 @@ from jaxtyping import Array, ArrayLike, Float
 
 from ._cache import cached_program
 from ._closed_loop import ERROR_DT0, NominalLoop, TrackingErrorLoop, solve_loop
-from ._control import DEFAULT_DELTA, LyapunovController
+from ._control import DEFAULT_DELTA, LyapunovController, exportable
 from ._equilibrium import static_equilibrium
 from ._gains import GAIN_NAMES, GainMap, controllers
 from ._lyapunov import QuadraticLyapunov
@@ -585,7 +585,8 @@ def value_and_grad(
     on (`enable_compilation_cache`, `pendax`) later processes load it traced (no user N)."""
     gain_map = gain_map or GainMap()
     w, sc = _full_weights(problem, weights, scales)
-    cache, args = getattr(problem.controller, "N", None) is None, (problem, gain_map, w, sc, extra)
+    cache = exportable(problem.controller)
+    args = (problem, gain_map, w, sc, extra)
     if problem.mode == "reverse":
         return lambda z: cached_program(_vg_reverse, z, *args, cache=cache)
     names = tuple(names or GAIN_NAMES)

@@ -106,11 +106,6 @@ def _timed_runs(run, args, log, what):
     return res, timed, max(res.wall_time_s - timed.wall_time_s, 0.0)
 
 
-def _programs_since(before: dict) -> dict:
-    """This run's program-cache traffic (`program_counts` now, less `before`)."""
-    return {k: v - before[k] for k, v in program_counts().items()}
-
-
 def run_nominal(px, case, args, out: Path, root: Path, log):
     before = program_counts()
     kw = dict(t1=args.t1, rtol=args.rtol, atol=args.atol, save_steps=True)
@@ -122,7 +117,7 @@ def run_nominal(px, case, args, out: Path, root: Path, log):
     a2 = float(case.controller.V.a2)
     summary = _summary_nominal(case, res, timed, compile_s, args, "Rodas5P", a2)
     summary["meta"] = {**run_metadata(NOMINAL_UNITS, args.command_line),
-                       "program_cache": _programs_since(before)}  # fmt: skip
+                       "program_cache": program_counts(before)}  # fmt: skip
     arrays = dict(
         t=res.t, theta=res.theta, thetadot=res.thetadot, Qc=res.Q_c, V=res.V, norm_A=res.norm_A,
         lam=res.lam,
@@ -194,7 +189,7 @@ def run_uncertain(px, case, args, out: Path, root: Path, log):
         "note": "beta_required is max over saved times of Eq. (53)'s right side",
     }
     summary["meta"] = {**run_metadata(UNCERTAIN_UNITS, args.command_line),
-                       "program_cache": _programs_since(before)}  # fmt: skip
+                       "program_cache": program_counts(before)}  # fmt: skip
     arrays = dict(
         t=res.t, theta=res.theta, thetadot=res.thetadot, theta_a=res.theta_a,
         thetadot_a=res.thetadot_a, e=res.e, edot=res.edot, Qc=res.Q_c, Qu=res.Q_u, V=res.V,

@@ -28,7 +28,7 @@ from ._closed_loop import (
     solve_loop,
     solver_stats,
 )
-from ._control import LyapunovController, SlidingModeController
+from ._control import LyapunovController, SlidingModeController, exportable
 from ._lyapunov import scalar_value
 from ._pendulum import Pendulum
 from ._solver import Rodas5P
@@ -297,10 +297,9 @@ def _timed_solve(loop, y0, t1, saveat, solver, ss, dt0, max_steps, progress, app
                  step_levels=None):  # fmt: skip
     """The jitted solve, its work counters and its wall time (compilation included on a first
     call); `t1` and `dt0` go in traced (`_traced`). Through the program cache where it is on,
-    except for a progress meter (a host callback) and a user weight N (whose SPD check a
-    cached program would turn into NaNs: `_cache._runtime_checks_as_nan`)."""
+    except for a progress meter (a host callback) and a user weight N (`exportable`)."""
     t0 = time.perf_counter()
-    cache = not progress and getattr(loop.controller, "N", None) is None
+    cache = not progress and exportable(loop.controller)
     ts, ys, result, stats = cached_program(
         _solve, loop, y0, _traced(t1), saveat, solver, ss, _traced(dt0), max_steps, progress,
         _traced(approach_limit), step_levels, cache=cache,

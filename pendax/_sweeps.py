@@ -64,7 +64,7 @@ from ._closed_loop import (
     TrackingErrorLoop,
     solve_loop,
 )
-from ._control import LyapunovController, SlidingModeController
+from ._control import LyapunovController, SlidingModeController, exportable
 from ._distributed import (
     LANES,
     chunk_fill,
@@ -377,7 +377,8 @@ def _sweep(
     nominal = solve_nominal_dense(p, controller, theta0, t1, nominal_rtol, nominal_atol)
     mine = process_chunks(n_chunks)
     pcount = jax.process_count()
-    run = device_map(_TrackOne(int(max_steps), int(envelope_points)), tuple(devices), depth)
+    run = device_map(_TrackOne(int(max_steps), int(envelope_points)), tuple(devices), depth,
+                     cache=exportable(controller))  # fmt: skip
     tol = tuple(jnp.asarray(x, jnp.float64) for x in (t1, rtol, atol))
     shared = (nominal, tabulate_drive(nominal, p, controller), p, controller, smc, theta_f, tol)
     times = np.linspace(0.0, float(t1), int(envelope_points))

@@ -366,7 +366,7 @@ def test_pendax_tune_with_its_defaults_lowers_the_objective_at_every_iteration(t
     _cache._CALLS.clear()
     before = _cache.program_counts()
     assert main(["tune", "--steps", "1", "--quiet", "--out", str(tmp_path / "again")]) == 0
-    counts = {k: v - before[k] for k, v in _cache.program_counts().items()}
+    counts = _cache.program_counts(before)
     assert counts["loaded"] >= 1 and counts["exported"] == 0, counts  # the objective: not traced
     again = json.loads((tmp_path / "again" / "history.json").read_text())
     strip = lambda h: {k: v for k, v in h.items() if k != "time_s"}

@@ -104,3 +104,19 @@ def test_a_failed_solve_from_the_cache_still_raises_with_its_reason(tmp_path, mo
         px.simulate(case.p, case.controller, case.theta0, t1=3.0, max_steps=20)
     r = px.simulate(case.p, case.controller, case.theta0, t1=3.0, max_steps=20, throw=False)
     assert not bool(r.success)
+
+
+@pytest.mark.slow  # compiles a sweep program (n = 3)
+def test_a_sweep_with_a_weight_n_runs_uncached(tmp_path, monkeypatch):
+    """A controller with a weight N (whose SPD check an exported program would hold as a NaN)
+    keeps the sweep's per-device program out of the program cache, as it keeps `simulate`'s
+    solve and the tuner's value-and-gradient (one rule: `_control.exportable`)."""
+    case = px.paper_case("i", n=3)
+    weighted = px.LyapunovController(case.controller.V, N=jnp.eye(3))
+    monkeypatch.setitem(_cache._STATE, "programs", tmp_path)
+    monkeypatch.setattr(_cache, "_CALLS", {})
+    before = _cache.program_counts()
+    res = px.sweep(case.p, weighted, case.smc, case.theta0, px.paper_uncertainty(3), 2, seed=1,
+                   t1=0.05)  # fmt: skip
+    assert res.summary()["succeeded"] == 2
+    assert _cache.program_counts(before)["exported"] == 0 and not list(tmp_path.iterdir())
